@@ -73,6 +73,14 @@ class ModelConfig:
     desc_dim: int = 256
     mean: tuple[float, float, float] = (0.5, 0.5, 0.5)  # timm's config for vit_base_r50_s16_384
     std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    # Structural options that reproduce the authors' released model (preset 'authors', docs/model.md):
+    cross_block: str = "paper"  # "paper": GatedCrossBlock; "authors": AuthorsCrossBlock (their dpt/vit.py)
+    vit_head_classes: int = 0  # >0 keeps timm's (unused) ImageNet head, as their checkpoint holds it
+    vit_final_norm: bool = False  # keep timm's (unused) final LayerNorm, as their checkpoint holds it
+    fusion_skip_units: str = "used"  # "all": every fusion block builds its skip RCU, used or not (DPT)
+    full_head: str = "conv"  # "conv": half-width conv head; "fusion": a fifth fusion block (DPT output_conv)
+    align_corners: bool = False  # decoder upsampling; True is DPT's (and the authors')
+    pos_embed_interpolation: str = "bicubic"  # resampling of the position grid; the authors' is "bilinear"
 
     def validate(self) -> None:
         """Raise InputError for inconsistent settings (called by ``endomix.config`` and ``build_model``)."""
@@ -95,6 +103,21 @@ class ModelConfig:
             raise InputError(
                 "ResNet bottleneck widths (channels/4) and stem_chs must be divisible by gn_groups"
             )
+        choices = {
+            "cross_block": ("paper", "authors"),
+            "fusion_skip_units": ("used", "all"),
+            "full_head": ("conv", "fusion"),
+            "pos_embed_interpolation": ("bicubic", "bilinear"),
+        }
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise InputError(f"{key} must be one of {', '.join(allowed)}, got {getattr(self, key)!r}")
+        if self.cross_block == "authors" and self.cross_mlp_ratio > 0:
+            raise InputError("cross_block 'authors' has no MLP after the cross-attention; set cross_mlp_ratio = 0")
+        if self.full_head == "fusion" and self.desc_dim != self.features:
+            raise InputError("full_head 'fusion' outputs `features` channels; set desc_dim = features")
+        if self.vit_head_classes < 0:
+            raise InputError(f"vit_head_classes must be >= 0, got {self.vit_head_classes}")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -121,11 +144,26 @@ PRESETS: dict[str, ModelConfig] = {
         features=64,
         desc_dim=64,
     ),
+    # The authors' released model (github.com/Beryl2000/EndoMatcher, dpt/vit.py + dpt/blocks.py), key for
+    # key: their gated cross-attention without an MLP, timm's unused head and final norm, DPT fusion
+    # blocks that all hold a skip unit, a fifth fusion block as the full-resolution head, DPT's
+    # align_corners=True and a bilinear position grid. `endomix import-weights` loads their checkpoint.
+    "authors": ModelConfig(
+        name="authors",
+        cross_mlp_ratio=0.0,
+        cross_block="authors",
+        vit_head_classes=1000,
+        vit_final_norm=True,
+        fusion_skip_units="all",
+        full_head="fusion",
+        align_corners=True,
+        pos_embed_interpolation="bilinear",
+    ),
 }
 
 
 def get_config(preset: str | ModelConfig) -> ModelConfig:
-    """A preset by name ('base', 'tiny'), or the config itself."""
+    """A preset by name ('base', 'tiny', 'authors'), or the config itself."""
     if isinstance(preset, ModelConfig):
         return preset
     if preset not in PRESETS:
@@ -212,6 +250,53 @@ class GatedCrossBlock(nn.Module):
         return x2 + self.mlp(self.norm_mlp(x2))
 
 
+class AuthorsCrossBlock(nn.Module):
+    """The authors' gated cross-attention (``GatedCrossAttentionBlock`` in their dpt/vit.py), with their
+    module names so their checkpoint maps one to one::
+
+        out_s = x_s + G * MHA(q = LN_q(x_s), k = v = LN_kv(x_t)),   G = sigmoid(W2 ReLU(W1 LN_g(x_s)))
+
+    ``torch.nn.MultiheadAttention`` (fused q/k/v projection), three LayerNorms with torch's default
+    eps 1e-5, the gate reading the un-normalised tokens through its own LayerNorm, no MLP after it, the
+    CLS token included. Order as theirs: the source is updated from the target first, then the target
+    from the *updated* source (so swapping the pair does not swap the outputs exactly). New weights:
+    the gate layers as in :class:`GatedCrossBlock` (last bias at ``gate_bias_init``); the attention
+    keeps torch's init.
+    """
+
+    def __init__(self, dim: int, num_heads: int, gate_ratio: float, gate_bias_init: float):
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.cross_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
+        hidden = max(1, round(dim * gate_ratio))
+        self.gate_mlp = nn.Sequential(
+            nn.LayerNorm(dim), nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, dim), nn.Sigmoid()
+        )
+        for m in (self.gate_mlp[1], self.gate_mlp[3]):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+        nn.init.constant_(self.gate_mlp[3].bias, gate_bias_init)
+
+    def attend(self, x: Tensor, ctx: Tensor) -> Tensor:
+        """``x`` updated from ``ctx`` (one direction)."""
+        kv = self.norm_kv(ctx)
+        delta = self.cross_attn(self.norm_q(x), kv, kv, need_weights=False)[0]
+        return x + self.gate_mlp(x) * delta
+
+    def forward(self, x1: Tensor) -> Tensor:
+        b = x1.shape[0] // 2
+        src = self.attend(x1[:b], x1[b:])
+        tgt = self.attend(x1[b:], src)
+        return torch.cat([src, tgt], dim=0)
+
+
+def _make_cross_block(cfg: ModelConfig) -> nn.Module:
+    if cfg.cross_block == "authors":
+        return AuthorsCrossBlock(cfg.embed_dim, cfg.cross_heads, cfg.gate_ratio, cfg.gate_bias_init)
+    return GatedCrossBlock(cfg.embed_dim, cfg.cross_heads, cfg.gate_ratio, cfg.cross_mlp_ratio, cfg.gate_bias_init)
+
+
 # ----------------------------------------------------------------------------------------------
 # Encoder
 # ----------------------------------------------------------------------------------------------
@@ -238,12 +323,14 @@ def _make_vit(cfg: ModelConfig) -> VisionTransformer:
         depth=cfg.depth,
         num_heads=cfg.num_heads,
         mlp_ratio=cfg.mlp_ratio,
-        num_classes=0,
+        num_classes=cfg.vit_head_classes,
         embed_layer=partial(HybridEmbed, backbone=backbone),
     )
     # The decoder reads block outputs directly (as DPT does): the final norm would be an unused
-    # parameter (a problem for DDP) and the head is gone with num_classes=0.
-    vit.norm = nn.Identity()
+    # parameter (a problem for DDP) and the head is gone with num_classes=0. The 'authors' preset keeps
+    # both, unused and frozen, because their checkpoint holds them (EndoMatcher.unused_parameters).
+    if not cfg.vit_final_norm:
+        vit.norm = nn.Identity()
     return vit
 
 
@@ -261,12 +348,7 @@ class Encoder(nn.Module):
         self.cfg = cfg
         self.vit = _make_vit(cfg)
         self.first_dual = cfg.depth - cfg.n_dual
-        self.cross = nn.ModuleList(
-            GatedCrossBlock(
-                cfg.embed_dim, cfg.cross_heads, cfg.gate_ratio, cfg.cross_mlp_ratio, cfg.gate_bias_init
-            )
-            for _ in range(cfg.n_dual)
-        )
+        self.cross = nn.ModuleList(_make_cross_block(cfg) for _ in range(cfg.n_dual))
 
     @property
     def backbone(self) -> ResNetV2:
@@ -277,8 +359,16 @@ class Encoder(nn.Module):
         stored = self.vit.patch_embed.grid_size
         pos = self.vit.pos_embed
         if tuple(grid) != tuple(stored):
-            # Other input sizes: resample the stored grid (bicubic, the CLS entry kept as it is).
-            pos = resample_abs_pos_embed(pos, new_size=list(grid), old_size=list(stored), num_prefix_tokens=1)
+            # Other input sizes: resample the stored grid (cfg.pos_embed_interpolation, CLS kept as is).
+            pos = resample_abs_pos_embed(
+                pos,
+                new_size=list(grid),
+                old_size=list(stored),
+                num_prefix_tokens=1,
+                interpolation=self.cfg.pos_embed_interpolation,
+                # The authors' F.interpolate(mode='bilinear') does not antialias.
+                antialias=self.cfg.pos_embed_interpolation == "bicubic",
+            )
         return pos.to(dtype)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor, list[Tensor], tuple[int, int]]:
@@ -343,24 +433,30 @@ class ResidualConvUnit(nn.Module):
         return x + self.conv2(F.relu(self.conv1(F.relu(x))))
 
 
-def _upsample(x: Tensor, size: tuple[int, int]) -> Tensor:
-    # align_corners=False keeps the half-pixel geometry that sample_descriptors assumes at every scale.
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+def _upsample(x: Tensor, size: tuple[int, int], align_corners: bool = False) -> Tensor:
+    # align_corners=False keeps the half-pixel geometry that sample_descriptors assumes at every scale;
+    # True only where a model was trained with it (DPT, the authors' weights).
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=align_corners)
 
 
 class FusionBlock(nn.Module):
-    """RefineNet-style fusion: (x + RCU(skip)) -> RCU -> bilinear upsampling -> 1x1 conv."""
+    """RefineNet-style fusion: (x + RCU(skip)) -> RCU -> bilinear upsampling -> 1x1 conv.
 
-    def __init__(self, c: int, has_skip: bool) -> None:
+    ``has_skip`` builds the skip unit; DPT builds it in every block, used or not (``fusion_skip_units =
+    "all"``), which is why the authors' checkpoint holds it for blocks fed by one input.
+    """
+
+    def __init__(self, c: int, has_skip: bool, align_corners: bool = False) -> None:
         super().__init__()
         self.rcu_skip = ResidualConvUnit(c) if has_skip else None
         self.rcu = ResidualConvUnit(c)
         self.out_conv = nn.Conv2d(c, c, 1)
+        self.align_corners = align_corners
 
     def forward(self, x: Tensor, skip: Tensor | None, size: tuple[int, int]) -> Tensor:
         if skip is not None:
             x = x + self.rcu_skip(skip)
-        return self.out_conv(_upsample(self.rcu(x), size))
+        return self.out_conv(_upsample(self.rcu(x), size, self.align_corners))
 
 
 class Decoder(nn.Module):
@@ -368,27 +464,34 @@ class Decoder(nn.Module):
 
     Inputs: ResNet maps at 1/4 and 1/8, hooked tokens (1/16, and 1/32 after downsampling), each to
     ``features`` channels, fused coarse to fine: 1/32 -> 1/16 -> 1/8 (out) -> 1/4 (out) -> 1/2
-    (out); a head upsamples 1/2 to full resolution. A 1x1 conv maps ``features`` to ``desc_dim``
-    where they differ.
+    (out); a head upsamples 1/2 to full resolution (``full_head``: a half-width conv head, or a fifth
+    fusion block as DPT's ``output_conv``). A 1x1 conv maps ``features`` to ``desc_dim`` where they
+    differ.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         fc = cfg.features
+        self.align_corners = cfg.align_corners
+        every = cfg.fusion_skip_units == "all"
+        fuse = partial(FusionBlock, fc, align_corners=cfg.align_corners)
         self.rn4 = nn.Conv2d(cfg.resnet_channels[0], fc, 3, padding=1, bias=False)
         self.rn8 = nn.Conv2d(cfg.resnet_channels[1], fc, 3, padding=1, bias=False)
         self.reassemble16 = Reassemble(cfg.embed_dim, fc, downsample=False)
         self.reassemble32 = Reassemble(cfg.embed_dim, fc, downsample=True)
-        self.fuse32 = FusionBlock(fc, has_skip=False)
-        self.fuse16 = FusionBlock(fc, has_skip=True)
-        self.fuse8 = FusionBlock(fc, has_skip=True)
-        self.fuse4 = FusionBlock(fc, has_skip=True)
-        half = max(1, fc // 2)
-        # Full-resolution head at half width: full-res activations dominate training memory.
-        self.head_pre = nn.Conv2d(fc, half, 3, padding=1)
-        self.head_post = nn.Sequential(
-            nn.Conv2d(half, half, 3, padding=1), nn.ReLU(), nn.Conv2d(half, cfg.desc_dim, 1)
-        )
+        self.fuse32 = fuse(has_skip=every)
+        self.fuse16 = fuse(has_skip=True)
+        self.fuse8 = fuse(has_skip=True)
+        self.fuse4 = fuse(has_skip=True)
+        if cfg.full_head == "fusion":
+            self.head = fuse(has_skip=every)
+        else:
+            half = max(1, fc // 2)
+            # Full-resolution head at half width: full-res activations dominate training memory.
+            self.head_pre = nn.Conv2d(fc, half, 3, padding=1)
+            self.head_post = nn.Sequential(
+                nn.Conv2d(half, half, 3, padding=1), nn.ReLU(), nn.Conv2d(half, cfg.desc_dim, 1)
+            )
         same = cfg.desc_dim == fc
         self.out = nn.ModuleDict(
             {str(n): nn.Identity() if same else nn.Conv2d(fc, cfg.desc_dim, 1) for n in (2, 4, 8)}
@@ -413,9 +516,16 @@ class Decoder(nn.Module):
         p4 = self.fuse8(p8, l8, l4.shape[-2:])
         p2 = self.fuse4(p4, l4, (h // 2, w // 2))
         out = {8: self.out["8"](p8), 4: self.out["4"](p4), 2: self.out["2"](p2)}
-        if full:
-            out[1] = self.head_post(_upsample(self.head_pre(p2), (h, w)))
+        if full and hasattr(self, "head"):
+            out[1] = self.head(p2, None, (h, w))
+        elif full:
+            out[1] = self.head_post(_upsample(self.head_pre(p2), (h, w), self.align_corners))
         return out
+
+    def unused_parameters(self) -> list[nn.Parameter]:
+        """Skip units of blocks fed by one input (built only with ``fusion_skip_units = "all"``)."""
+        blocks = [self.fuse32] + ([self.head] if hasattr(self, "head") else [])
+        return [p for b in blocks if b.rcu_skip is not None for p in b.rcu_skip.parameters()]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -439,6 +549,16 @@ class EndoMatcher(nn.Module):
         self.decoder = Decoder(cfg)
         self.register_buffer("mean", torch.tensor(cfg.mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(cfg.std).view(1, 3, 1, 1), persistent=False)
+        # Held only so a checkpoint that has them (the authors') loads key for key; never trained.
+        for p in self.unused_parameters():
+            p.requires_grad_(False)
+
+    def unused_parameters(self) -> list[nn.Parameter]:
+        """Parameters the forward pass never reads (timm's head and final norm, idle fusion skip units);
+        empty for 'base' and 'tiny'."""
+        vit = self.encoder.vit
+        extra = [m for m in (vit.head, vit.norm) if not isinstance(m, nn.Identity)]
+        return [p for m in extra for p in m.parameters()] + self.decoder.unused_parameters()
 
     @property
     def desc_dim(self) -> int:
@@ -510,6 +630,21 @@ class EndoMatcher(nn.Module):
         for p in self.encoder.backbone.parameters():
             p.requires_grad_(trainable)
 
+    def fit_pos_embed(self, pos: Tensor) -> Tensor:
+        """A stored square (1, 1 + s*s, D) position embedding resampled to this model's grid
+        (``cfg.pos_embed_interpolation``, CLS entry kept), for weights saved at another ``img_size``."""
+        grid = list(self.encoder.vit.patch_embed.grid_size)
+        side = int(round((pos.shape[1] - 1) ** 0.5))
+        if side * side + 1 != pos.shape[1]:
+            raise InputError(f"pos_embed of shape {tuple(pos.shape)} is not a square grid plus CLS")
+        interp = self.cfg.pos_embed_interpolation
+        out = resample_abs_pos_embed(
+            pos.float(), new_size=grid, old_size=[side, side], num_prefix_tokens=1,
+            interpolation=interp, antialias=interp == "bicubic",
+        )
+        logger.info("resampled pos_embed from %dx%d to %dx%d (%s)", side, side, grid[0], grid[1], interp)
+        return out.to(pos.dtype)
+
     def load_pretrained(self, path: str | Path) -> tuple[list[str], list[str]]:
         """Load a timm ``vit_base_r50_s16_384`` state dict (.pth/.pt/.bin/.safetensors) into the encoder.
 
@@ -521,20 +656,13 @@ class EndoMatcher(nn.Module):
             if sd and all(k.startswith(prefix) for k in sd):
                 sd = {k[len(prefix) :]: v for k, v in sd.items()}
         target = self.encoder.vit
-        unused_ok = [k for k in sd if k.startswith(("head.", "norm.", "fc_norm."))]
+        own = target.state_dict()
+        # Unused by the decoder; loaded where the config keeps them ('authors'), else dropped.
+        unused_ok = [k for k in sd if k.startswith(("head.", "norm.", "fc_norm.")) and k not in own]
         for k in unused_ok:
             sd.pop(k)
         if "pos_embed" in sd and sd["pos_embed"].shape != target.pos_embed.shape:
-            old = sd["pos_embed"]
-            side = int(round((old.shape[1] - 1) ** 0.5))
-            sd["pos_embed"] = resample_abs_pos_embed(
-                old.float(),
-                new_size=list(target.patch_embed.grid_size),
-                old_size=[side, side],
-                num_prefix_tokens=1,
-            )
-            logger.info("resampled pos_embed from %dx%d to %s", side, side, target.patch_embed.grid_size)
-        own = target.state_dict()
+            sd["pos_embed"] = self.fit_pos_embed(sd["pos_embed"])
         bad_shape = [k for k, v in sd.items() if k in own and own[k].shape != v.shape]
         if bad_shape:
             raise InputError(
