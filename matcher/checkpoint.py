@@ -93,6 +93,38 @@ def load_model_from_checkpoint(path: str | Path, device: str | torch.device = "c
     return model.to(device).eval(), state
 
 
+def init_from_checkpoint(model: Any, path: str | Path) -> dict[str, Any]:
+    """Load a checkpoint's model weights into ``model`` to start a new run (``endomix train --init``).
+
+    Any checkpoint with a ``model_config`` works (``endomix train``, ``endomix import-weights``); its
+    architecture must equal the model's except ``img_size``, whose position embedding is resampled.
+    Optimiser, schedule and progress are not taken: the run starts at step 0. Returns the checkpoint's
+    ``imported_from`` / ``progress`` info for the log.
+    """
+    from matcher.model import config_dict, config_from_dict
+
+    state = load_checkpoint(path, map_location="cpu")
+    try:
+        theirs = config_dict(config_from_dict(json.loads(state["model_config"])))
+    except (KeyError, TypeError, json.JSONDecodeError):
+        raise InputError(f"--init {path} has no model config; pass a checkpoint from `endomix train` "
+                         "or `endomix import-weights`") from None
+    ours = config_dict(model.cfg)
+    diff = sorted(k for k in ours if k not in ("img_size", "name") and ours[k] != theirs[k])
+    if diff:
+        raise InputError(
+            f"--init {path} holds a '{theirs['name']}' model but the recipe builds '{ours['name']}' "
+            f"(they differ in {', '.join(diff[:4])}); set [model] preset = \"{theirs['name']}\" in the recipe"
+        )
+    sd = dict(state["model"])
+    key = "encoder.vit.pos_embed"
+    if key in sd and sd[key].shape != model.encoder.vit.pos_embed.shape:
+        sd[key] = model.fit_pos_embed(sd[key])
+    model.load_state_dict(sd)
+    info = state.get("imported_from") or ""
+    return {"path": str(path), "imported_from": info, "progress": state.get("progress", {})}
+
+
 def resolve_resume(path: str | Path) -> Path:
     """A run folder (its last.pt) or a checkpoint file."""
     p = Path(path)

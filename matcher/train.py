@@ -50,6 +50,7 @@ from endomix.errors import InputError
 from endomix.progress import progress
 from endomix.shards import ShardDataset
 from matcher.checkpoint import (  # noqa: F401 - load_model_from_checkpoint is re-exported
+    init_from_checkpoint,
     load_checkpoint,
     load_model_from_checkpoint,
     resolve_resume,
@@ -201,6 +202,7 @@ class RunOptions:
     max_steps: int = 0  # stop after this many optimiser steps in total; 0 = no cap
     resume: bool = False
     val_data: tuple[Path, ...] = ()  # validate on these datasets instead of a held-out split
+    init: Path | None = None  # start from this checkpoint's model weights (a new run, step 0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -728,6 +730,12 @@ class Trainer:
             log.info("bf16 autocast on CPU: supported, but often slower than float32 there")
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts them)
         self.model = model if model is not None else build_model(model_config(cfg), cfg.model.pretrained)
+        if options.init is not None:
+            if options.resume:
+                raise InputError("--init starts a new run from a checkpoint's weights and --resume continues "
+                                 "one; pass only one of them")
+            init_from_checkpoint(self.model, options.init)
+            log.info("initialised the model from %s", options.init)
         self.model.to(self.dist.device)
         self.progress = Progress()
         self.resume_state: dict[str, Any] | None = None

@@ -31,6 +31,7 @@ from matcher.train import (
     RunOptions,
     StageConfig,
     StepContext,
+    Trainer,
     build_optimizer,
     build_scheduler,
     load_model_from_checkpoint,
@@ -311,6 +312,30 @@ def test_cli_train_prints_parameters_table_and_checkpoints(tmp_path, two_domains
     assert load_checkpoint(tmp_path / "run" / "last.pt")["progress"]["global_step"] == 4
     bad = runner.invoke(app, ["train", "--config", str(_recipe(tmp_path)), "--out", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "no training data" in bad.output
+
+
+def test_train_init_starts_a_new_run_from_checkpoint_weights(tmp_path, two_domains):
+    from endomix.cli import app
+
+    first = train(load_train_config(_recipe(tmp_path)), two_domains, tmp_path / "a", RunOptions(device="cpu",
+                                                                                               max_steps=1))
+    ck = tmp_path / "a" / "last.pt"
+    trained = load_checkpoint(ck)["model"]
+    trainer = Trainer(load_train_config(_recipe(tmp_path)), two_domains, tmp_path / "b",
+                      RunOptions(device="cpu", init=ck))
+    now = trainer.model.state_dict()
+    assert first.global_step == 1 and trainer.progress.global_step == 0
+    assert all(torch.equal(now[k], trained[k]) for k in trained)
+    with pytest.raises(InputError, match="--init starts a new run"):
+        Trainer(load_train_config(_recipe(tmp_path)), two_domains, tmp_path / "c",
+                RunOptions(device="cpu", init=ck, resume=True))
+    args = ["train", "--config", str(_recipe(tmp_path)), "--data", str(two_domains[0]), "--out",
+            str(tmp_path / "d"), "--device", "cpu", "--max-steps", "1", "-q"]
+    r = CliRunner().invoke(app, args + ["--init", str(ck)])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "d" / "last.pt")["progress"]["global_step"] == 1
+    r = CliRunner().invoke(app, args[:-3] + ["--init", str(tmp_path / "none.pt")])
+    assert r.exit_code == 2 and "not found" in r.output
 
 
 def test_ddp_two_processes_on_gloo_match_a_single_process(tmp_path, two_domains):

@@ -40,6 +40,10 @@ def register(app: typer.Typer) -> None:
         resume: Annotated[
             bool, typer.Option("--resume", help="Continue the run in --out from last.pt.")
         ] = False,
+        init: Annotated[
+            Path | None,
+            typer.Option("--init", help="Start from this checkpoint's weights (e.g. from import-weights)."),
+        ] = None,
         device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
         bf16: Annotated[
             bool, typer.Option("--bf16", help="bfloat16 autocast (CUDA; CPU works too).")
@@ -75,7 +79,8 @@ def register(app: typer.Typer) -> None:
                 raise InputError("--max-steps must be at least 1")
             cfg = load_train_config(config, {"seed": seed, "data.workers": workers})
             opts = RunOptions(
-                device=device, bf16=bf16, max_steps=max_steps or 0, resume=resume, val_data=tuple(val or ())
+                device=device, bf16=bf16, max_steps=max_steps or 0, resume=resume, val_data=tuple(val or ()),
+                init=init,
             )
             trainer = Trainer(cfg, datasets, out, opts)
             if trainer.dist.main and not json_out:
