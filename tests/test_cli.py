@@ -9,7 +9,7 @@ from endomix.cli.common import run, table
 from endomix.errors import InputError
 
 COMMANDS = ["simulate", "clip", "build-synthetic", "build-depth", "build-sfm", "stats", "verify", "audit",
-            "train", "match", "eval", "doctor", "demo"]
+            "train", "import-weights", "match", "eval", "doctor", "demo"]
 
 
 def test_every_stage_is_listed_in_data_flow_order():

@@ -41,6 +41,7 @@ _COMMAND_MODULES = [
     "verify",
     "audit",
     "train",
+    "import_weights",
     "match",
     "evaluate",
     "doctor",
