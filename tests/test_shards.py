@@ -118,14 +118,119 @@ def test_verify_flags_out_of_image_labels(tmp_path):
         c = g["corr"][()]
         c[0, 0] = 1000.0
         g["corr"][...] = c
-    man = load_manifest(tmp_path / "d")
+    _reseal(tmp_path / "d", shard)
+    assert any("outside the image" in p for p in verify_dataset(tmp_path / "d"))
+
+
+def _reseal(ds, shard):
+    """Record an edited shard's new checksum in the manifest, as a careless tool would."""
     from endomix.shards.builder import sha256_file
 
+    man = load_manifest(ds)
     for s in man["shards"]:
         if s["file"] == shard.name:
             s["sha256"], s["bytes"] = sha256_file(shard), shard.stat().st_size
-    (tmp_path / "d" / "manifest.json").write_text(json.dumps(man))
-    assert any("outside the image" in p for p in verify_dataset(tmp_path / "d"))
+    (ds / "manifest.json").write_text(json.dumps(man))
+
+
+def _flip_label_byte(shard):
+    """Change one stored coordinate in place (the shard still opens and reads)."""
+    with h5py.File(shard, "r+") as f:
+        g = f["clips"][list(f["clips"])[0]]
+        c = g["corr"][()]
+        c[0, 1] += 3.85
+        g["corr"][...] = c
+
+
+def test_rerun_rebuilds_a_corrupted_shard_instead_of_laundering_it(tmp_path):
+    man = _build(tmp_path / "d")
+    good = [s["sha256"] for s in man["shards"]]
+    shard = tmp_path / "d" / "shard-00001.h5"
+    _flip_label_byte(shard)
+    assert verify_dataset(tmp_path / "d")  # caught by the checksum
+    man2 = _build(tmp_path / "d")  # the same command again
+    assert [s["sha256"] for s in man2["shards"]] == good
+    assert verify_dataset(tmp_path / "d") == []
+    # A killed build (no manifest yet) trusts a kept shard only by the checksum recorded when it was written.
+    (tmp_path / "d" / "manifest.json").unlink()
+    _flip_label_byte(shard)
+    man3 = _build(tmp_path / "d")
+    assert [s["sha256"] for s in man3["shards"]] == good
+
+
+def test_deep_verify_decodes_frames_and_checks_label_arrays(tmp_path):
+    _build(tmp_path / "d")
+    shard = tmp_path / "d" / "shard-00000.h5"
+    with h5py.File(shard, "r+") as f:
+        g = f["clips"]["clip1"]
+        buf = g["frames"][1].copy()
+        buf[40:] = 7  # keeps the PNG signature, breaks the image data
+        g["frames"][1] = buf
+        T = g["cam_from_world"][()]
+        T[2, 0, 0] = 3.0
+        g["cam_from_world"][...] = T
+    _reseal(tmp_path / "d", shard)
+    assert verify_dataset(tmp_path / "d") == []  # the fast default trusts a consistent manifest
+    probs = verify_dataset(tmp_path / "d", decode=True)
+    assert "shard-00000.h5:clip1: frame 1 does not decode" in probs
+    assert "shard-00000.h5:clip1: cam_from_world is not a rigid transform" in probs
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+
+    res = CliRunner().invoke(app, ["verify", str(tmp_path / "d"), "--deep"])
+    assert res.exit_code == 2 and "frame 1 does not decode" in res.output
+
+
+def test_readers_refuse_a_shard_that_differs_from_its_manifest(tmp_path):
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+    from endomix.report.stats import dataset_stats
+
+    _build(tmp_path / "d")
+    assert len(ShardDataset(tmp_path / "d")) == 21
+    _flip_label_byte(tmp_path / "d" / "shard-00002.h5")
+    with pytest.raises(InputError, match="shard-00002.h5 differs from the SHA-256 in its manifest"):
+        ShardDataset(tmp_path / "d")
+    with pytest.raises(InputError, match="differs from the SHA-256"):
+        dataset_stats([tmp_path / "d"])
+    res = CliRunner().invoke(app, ["stats", str(tmp_path / "d")])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+    (tmp_path / "d" / "shard-00002.h5").unlink()
+    with pytest.raises(InputError, match="listed in the manifest but missing"):
+        ShardDataset(tmp_path / "d")
+
+
+def test_manifest_problems_are_one_line_errors(tmp_path):
+    _build(tmp_path / "d")
+    path = tmp_path / "d" / "manifest.json"
+    text = path.read_bytes()
+    path.write_bytes(text[:20] + b"\xff" + text[21:])
+    with pytest.raises(InputError, match="not UTF-8"):
+        load_manifest(tmp_path / "d")
+    path.write_text(json.dumps({"schema": "someone.else", "schema_version": 7}))
+    with pytest.raises(InputError, match="not an EndoMix dataset manifest"):
+        load_manifest(tmp_path / "d")
+    assert "newer" not in verify_dataset(tmp_path / "d")[0]
+
+
+def test_an_empty_build_never_verifies(tmp_path):
+    spec = BuildSpec("test", {"domain": "dom"}, 0, units_per_shard=3)
+    man = build_dataset(tmp_path / "e", [{"id": "bad1"}, {"id": "bad2"}], produce, {"domain": "dom"}, spec)
+    assert man["totals"]["pairs"] == 0 and len(man["failures"]) == 2
+    assert verify_dataset(tmp_path / "e") == [
+        "holds no pairs: the build produced nothing (2 input(s) failed; see the manifest's failures) and must "
+        "not be used"]
+
+
+def test_a_second_writer_is_refused_with_one_line(tmp_path):
+    from endomix.locking import output_lock
+
+    with output_lock(tmp_path / "d"):
+        with pytest.raises(InputError, match=r"being written by another endomix process \(pid \d+\)"):
+            _build(tmp_path / "d")
+    assert _build(tmp_path / "d")["totals"]["clips"] == 7  # the lock goes with its holder
 
 
 class _Torchable(torch.utils.data.Dataset):

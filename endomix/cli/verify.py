@@ -16,18 +16,20 @@ def register(app: typer.Typer) -> None:
     def verify(
         datasets: Annotated[list[Path], typer.Argument(help="Dataset folders (each with manifest.json).")],
         shallow: Annotated[bool, typer.Option("--shallow", help="Skip the per-correspondence bounds check.")] = False,
+        deep: Annotated[bool, typer.Option("--deep", help="Also decode every frame and check every label "
+                                           "array (slow).")] = False,
         json_out: JsonOut = False,
         verbose: Verbose = False,
         quiet: Quiet = False,
     ) -> None:
-        """Check checksums, schema and label sanity of datasets.
+        """Check checksums, schema and label sanity of datasets (--deep: decode every frame too).
 
         Example: endomix verify data/endomix6/synthetic
         """
         from endomix.shards.verify import verify_dataset
 
         def body() -> None:
-            report = {str(d): verify_dataset(d, deep=not shallow) for d in datasets}
+            report = {str(d): verify_dataset(d, deep=not shallow, decode=deep) for d in datasets}
             if json_out:
                 emit_json({"ok": not any(report.values()), "problems": report})
             else:

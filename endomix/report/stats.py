@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.shards.reader import load_manifest, open_shard
+from endomix.shards.reader import check_checksums, open_shard
 
 COLUMNS = ["domain", "label_types", "seqs", "frames", "pairs", "corr_mean", "corr_median", "corr_min",
            "gap_median", "gap_max", "size_mb"]
@@ -30,7 +30,7 @@ def _collect(datasets: list[str | Path]) -> dict[str, dict[str, Any]]:
     """Per-domain raw arrays: corr counts per pair, gaps per non-synthetic pair, counts, bytes."""
     doms: dict[str, dict[str, Any]] = {}
     for d in datasets:
-        man = load_manifest(d)
+        man = check_checksums(d)
         for s in man.get("shards", []):
             path = Path(d) / s["file"]
             frames_by_dom: dict[str, int] = {}

@@ -11,7 +11,6 @@ in its shard and in the manifest, and the build goes on.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import platform
@@ -26,7 +25,9 @@ import numpy as np
 from endomix import __version__
 from endomix.errors import EndomixError, InputError
 from endomix.executors import ExecutorConfig, run_jobs
+from endomix.locking import output_lock
 from endomix.shards.format import MANIFEST_NAME, MANIFEST_SCHEMA, SCHEMA_VERSION, ClipRecord
+from endomix.shards.reader import open_shard, sha256_file
 from endomix.shards.writer import ShardWriter
 
 log = logging.getLogger(__name__)
@@ -45,15 +46,6 @@ class BuildSpec:
     units_per_shard: int = 8
     encoding: str = "png"
     jpeg_quality: int = 95
-
-
-def sha256_file(path: str | Path) -> str:
-    """Hex SHA-256 of a file, streamed."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def unit_rng(seed: int, index: int) -> np.random.Generator:
@@ -79,6 +71,11 @@ def _shard_name(i: int) -> str:
     return f"shard-{i:05d}.h5"
 
 
+def _sidecar(path: Path) -> Path:
+    """Where a finished shard's SHA-256 is recorded the moment it is written (before any manifest)."""
+    return path.with_name(f".{path.name}.sha256")
+
+
 def build_shard(out_dir: str, shard_index: int, first_unit: int, units: list[Any], produce: Producer,
                 config: Any, spec: BuildSpec) -> dict[str, Any]:
     """Produce and write one shard (top-level so it pickles into workers and Ray tasks)."""
@@ -100,7 +97,9 @@ def build_shard(out_dir: str, shard_index: int, first_unit: int, units: list[Any
             for rec in records:
                 writer.add_clip(rec)
         writer.set_failures(failures)
-    return _shard_summary(path)
+    summary = _shard_summary(path)
+    _atomic_write(_sidecar(path), summary["sha256"] + "\n")
+    return summary
 
 
 def _unit_label(unit: Any) -> str:
@@ -110,8 +109,6 @@ def _unit_label(unit: Any) -> str:
 
 
 def _shard_summary(path: Path) -> dict[str, Any]:
-    from endomix.shards.reader import open_shard
-
     with open_shard(path) as f:
         counts = json.loads(f.attrs["counts"])
         domains = json.loads(f.attrs["domains"])
@@ -153,7 +150,16 @@ def build_dataset(out_dir: str | Path, units: list[Any], produce: Producer, conf
         raise InputError("nothing to build: no inputs were found (check the paths you passed)")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder; choose another path")
-    out.mkdir(parents=True, exist_ok=True)
+    with output_lock(out):
+        manifest = _build_locked(out, units, produce, config, spec, executor)
+        if extra_manifest:
+            manifest.update(extra_manifest)
+        _atomic_write(out / MANIFEST_NAME, json.dumps(manifest, indent=2, sort_keys=True))
+    return manifest
+
+
+def _build_locked(out: Path, units: list[Any], produce: Producer, config: Any, spec: BuildSpec,
+                  executor: ExecutorConfig | None) -> dict[str, Any]:
     key = json.loads(json.dumps(_build_key(spec, units), sort_keys=True, default=str))
     key_path = out / BUILD_KEY_NAME
     if key_path.exists():
@@ -167,15 +173,16 @@ def build_dataset(out_dir: str | Path, units: list[Any], produce: Producer, conf
         _atomic_write(key_path, json.dumps(key, sort_keys=True, indent=1))
     t0 = time.time()
     n = spec.units_per_shard
+    recorded = _recorded_checksums(out)
     jobs, done = [], {}
     for si, start in enumerate(range(0, len(units), n)):
         path = out / _shard_name(si)
         if path.exists():
-            try:
-                done[si] = _shard_summary(path)
+            summary = _kept_shard(path, recorded.get(path.name))
+            if summary is not None:
+                done[si] = summary
                 continue
-            except EndomixError:
-                path.unlink()
+            path.unlink()
         jobs.append((si, (str(out), si, start, units[start:start + n], produce, config, spec)))
     if done:
         log.info("resuming: %d of %d shards already complete", len(done), len(done) + len(jobs))
@@ -198,10 +205,38 @@ def build_dataset(out_dir: str | Path, units: list[Any], produce: Producer, conf
         "shards": shards,
         "build_seconds": round(time.time() - t0, 3),
     }
-    if extra_manifest:
-        manifest.update(extra_manifest)
-    _atomic_write(out / MANIFEST_NAME, json.dumps(manifest, indent=2, sort_keys=True))
     return manifest
+
+
+def _recorded_checksums(out: Path) -> dict[str, str]:
+    """SHA-256 of each shard as recorded by an earlier run: the manifest's, unreadable manifests ignored."""
+    try:
+        man = json.loads((out / MANIFEST_NAME).read_text())
+        return {str(s["file"]): str(s["sha256"]) for s in man.get("shards", [])}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def _kept_shard(path: Path, manifest_sha: str | None) -> dict[str, Any] | None:
+    """The summary of a finished shard that may be kept, or None when it must be rebuilt.
+
+    A shard is kept only if its bytes still match the SHA-256 recorded when it was written (its
+    sidecar, else the manifest): re-hashing whatever is on disk would launder a corrupted shard.
+    """
+    side = _sidecar(path)
+    expected = side.read_text().strip() if side.is_file() else manifest_sha
+    try:
+        summary = _shard_summary(path)
+    except EndomixError:
+        return None
+    if expected is None:
+        log.warning("%s: no recorded checksum to trust it by; rebuilding it", path.name)
+        return None
+    if summary["sha256"] != expected:
+        log.warning("%s: bytes differ from the checksum recorded when it was written (corrupt or "
+                    "changed); rebuilding it", path.name)
+        return None
+    return summary
 
 
 def _atomic_write(path: Path, text: str) -> None:

@@ -8,9 +8,11 @@ each worker instead of sharing one across a fork.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -18,7 +20,7 @@ import h5py
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.shards.format import MANIFEST_NAME, SCHEMA, SCHEMA_VERSION, PairSample
+from endomix.shards.format import MANIFEST_NAME, MANIFEST_SCHEMA, SCHEMA, SCHEMA_VERSION, PairSample
 
 
 def decode_frame(buf: np.ndarray) -> np.ndarray:
@@ -36,12 +38,57 @@ def load_manifest(dataset: str | Path) -> dict:
         raise InputError(f"{dataset} is not an EndoMix dataset (no {MANIFEST_NAME}); build one with `endomix "
                          "build-synthetic`, `build-depth` or `build-sfm`, or finish a build by re-running it")
     try:
-        man = json.loads(path.read_text())
+        man = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path} is not UTF-8 text (bad byte at offset {exc.start}); it is corrupt: rebuild "
+                         "the dataset by re-running its build command") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{path} is not valid JSON ({exc}); rebuild the dataset") from None
-    if man.get("schema_version", 0) > SCHEMA_VERSION:
+    if not isinstance(man, dict) or man.get("schema") != MANIFEST_SCHEMA:
+        found = man.get("schema") if isinstance(man, dict) else type(man).__name__
+        raise InputError(f"{path} is not an EndoMix dataset manifest (schema {found!r}, expected "
+                         f"{MANIFEST_SCHEMA!r}); point at a folder built by endomix")
+    if not isinstance(man.get("schema_version"), int) or not isinstance(man.get("shards"), list):
+        raise InputError(f"{path} has no valid schema_version or shards list; rebuild the dataset")
+    if man["schema_version"] > SCHEMA_VERSION:
         raise InputError(f"{dataset} uses schema version {man.get('schema_version')}, newer than this "
                          f"EndoMix reads ({SCHEMA_VERSION}); upgrade endomix")
+    return man
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file, streamed."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=4096)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
+    # Cached per (path, size, mtime): a process hashes each shard once however many readers open it.
+    return sha256_file(path)
+
+
+def check_checksums(dataset: str | Path, manifest: dict | None = None) -> dict:
+    """Refuse a dataset whose shards differ from the SHA-256 in its manifest; returns the manifest.
+
+    Every reader (training, evaluation, stats) calls this before trusting the labels, so a flipped
+    byte is an error instead of a silently wrong label.
+    """
+    man = manifest if manifest is not None else load_manifest(dataset)
+    for s in man["shards"]:
+        path = Path(dataset) / s["file"]
+        try:
+            st = path.stat()
+        except OSError:
+            raise InputError(f"{path} is listed in the manifest but missing; re-run the build command to "
+                             "rebuild it") from None
+        if st.st_size != s.get("bytes", st.st_size) or _sha256(str(path.resolve()), st.st_size,
+                                                               st.st_mtime_ns) != s.get("sha256"):
+            raise InputError(f"{path} differs from the SHA-256 in its manifest (corrupt or changed since the "
+                             f"build); run `endomix verify {dataset}` and re-run the build command to rebuild it")
     return man
 
 
@@ -95,7 +142,7 @@ class ShardDataset:
             datasets = [datasets]
         self.shard_paths: list[Path] = []
         for d in datasets:
-            man = load_manifest(d)
+            man = check_checksums(d)
             for s in man["shards"]:
                 self.shard_paths.append(Path(d) / s["file"])
         clips: list[_ClipRef] = []

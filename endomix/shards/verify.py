@@ -10,17 +10,20 @@ import numpy as np
 from endomix.errors import EndomixError
 from endomix.shards.builder import sha256_file
 from endomix.shards.format import LABEL_TYPES
-from endomix.shards.reader import load_manifest, open_shard
+from endomix.shards.reader import decode_frame, load_manifest, open_shard
 
 _REQUIRED = {"frames", "fov_masks", "pairs", "corr_offsets", "corr", "frame_ids"}
 
 
-def verify_dataset(dataset: str | Path, deep: bool = True) -> list[str]:
+def verify_dataset(dataset: str | Path, deep: bool = True, decode: bool = False) -> list[str]:
     """Return a list of problems (empty when the dataset is sound).
 
-    Checks each shard's SHA-256 and size against the manifest, the schema attributes, the dtypes
-    (float32 coordinates, int32 pairs, int64 offsets), offset monotonicity and, with ``deep``,
-    that every correspondence is finite and inside its frames.
+    Checks each shard's SHA-256 and size against the manifest (this alone catches any flipped
+    byte), the schema attributes, the dtypes (float32 coordinates, int32 pairs, int64 offsets),
+    offset monotonicity and, with ``deep``, that every correspondence is finite and inside its
+    frames. ``decode`` also decodes every frame and checks every label array (masks, K, poses,
+    homographies, frame ids): slow, and what to run on data whose manifest you do not trust.
+    A dataset that holds no pairs is a problem: an empty build never verifies.
     """
     problems: list[str] = []
     try:
@@ -48,10 +51,46 @@ def verify_dataset(dataset: str | Path, deep: bool = True) -> list[str]:
                 totals[k] += counts[k]
             for name in f["clips"]:
                 problems += _check_clip(f["clips"][name], f"{s['file']}:{name}", deep)
+                if decode and not problems:
+                    problems += _decode_clip(f["clips"][name], f"{s['file']}:{name}")
     for k, v in totals.items():
         if man.get("totals", {}).get(k) != v:
             problems.append(f"manifest total {k}={man.get('totals', {}).get(k)} but shards hold {v}")
+    if not problems and totals["pairs"] == 0:
+        problems.append(f"holds no pairs: the build produced nothing ({len(man.get('failures', []))} input(s) "
+                        "failed; see the manifest's failures) and must not be used")
     return problems
+
+
+def _decode_clip(g, where: str) -> list[str]:
+    """Decode every frame and check every label array of one clip group."""
+    out = []
+    n, h, w = len(g["frames"]), int(g.attrs["height"]), int(g.attrs["width"])
+    encoding = str(g.attrs.get("frame_encoding", "png"))
+    for i in range(n):
+        try:
+            img = np.asarray(g["frames"][i]) if encoding == "raw" else decode_frame(g["frames"][i])
+        except EndomixError:
+            out.append(f"{where}: frame {i} does not decode")
+            continue
+        if img.shape != (h, w, 3) or img.dtype != np.uint8:
+            out.append(f"{where}: frame {i} decodes to {img.shape} {img.dtype}, expected ({h}, {w}, 3) uint8")
+    masks = g["fov_masks"][()]
+    if masks.shape != (n, h, w) or not np.isin(masks, (0, 1)).all():
+        out.append(f"{where}: fov_masks must be (N,H,W) of 0/1, got {masks.shape}")
+    if len(g["frame_ids"]) != n:
+        out.append(f"{where}: {len(g['frame_ids'])} frame_ids for {n} frames")
+    shapes = {"K": (n, 3, 3), "cam_from_world": (n, 4, 4), "homographies": (len(g["pairs"]), 3, 3)}
+    for name, shape in shapes.items():
+        if name not in g:
+            continue
+        a = g[name][()]
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            out.append(f"{where}: {name} must be finite {shape}, got {a.shape}")
+        elif name == "cam_from_world" and (not np.allclose(a[:, 3], [0, 0, 0, 1]) or not np.allclose(
+                a[:, :3, :3] @ a[:, :3, :3].transpose(0, 2, 1), np.eye(3), atol=1e-4)):
+            out.append(f"{where}: cam_from_world is not a rigid transform")
+    return out
 
 
 def _check_clip(g, where: str, deep: bool) -> list[str]:
