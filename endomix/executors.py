@@ -13,7 +13,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from endomix.errors import MissingDependencyError
+from endomix.errors import InputError, MissingDependencyError
 from endomix.progress import progress
 
 log = logging.getLogger(__name__)
@@ -28,6 +28,12 @@ class ExecutorConfig:
     ray_address: str | None = None
     num_cpus_per_task: float = 1.0
     num_gpus_per_task: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("local", "ray"):
+            raise InputError(f"--executor must be local or ray, got {self.kind!r}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise InputError(f"--workers must be at least 1, got {self.workers}")
 
 
 def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], cfg: ExecutorConfig, desc: str = "jobs") -> list[Any]:

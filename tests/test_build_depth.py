@@ -224,3 +224,24 @@ def test_pose_file_problems_are_input_errors(tmp_path):
         get_reader("c3vd")(src)
     with pytest.raises(InputError, match="missing SimCol3D frames"):
         get_reader("simcol3d")(tmp_path)
+
+
+def test_one_bad_sequence_does_not_stop_the_others_and_workers_do_not_change_the_build(tmp_path):
+    runner = CliRunner()
+    good = write_c3vd(tmp_path / "good", n=4)
+    bad = write_c3vd(tmp_path / "bad", n=3)
+    (bad / "cam.txt").unlink()
+    out = tmp_path / "ds"
+    args = ["build-depth", str(bad), str(good), "--format", "c3vd", "--out", str(out), "--max-gap", "2",
+            "--points-per-pair", "20", "-q"]
+    r = runner.invoke(app, [*args, "--workers", "1"])
+    assert r.exit_code == 2, r.output
+    assert f"failed input {bad}:" in r.output and "cam.txt" in r.output
+    assert r.output.strip().splitlines()[-1].startswith("error: 1 input(s) failed (listed above)")
+    first = json.loads((out / "manifest.json").read_text())
+    assert first["totals"]["pairs"] > 0 and first["input_failures"][0]["input"] == str(bad)
+    # A resume with another worker count is the same build (execution options are not its identity).
+    r = runner.invoke(app, [*args, "--workers", "2"])
+    assert r.exit_code == 2 and "different inputs or settings" not in r.output, r.output
+    again = json.loads((out / "manifest.json").read_text())
+    assert [s["sha256"] for s in again["shards"]] == [s["sha256"] for s in first["shards"]]

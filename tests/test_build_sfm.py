@@ -253,6 +253,21 @@ def test_cli_build_sfm_and_bad_camera(small_clips, tmp_path):
         assert json.loads(g.attrs["provenance"])["camera"]["fixed"] is True
 
 
+def test_cli_build_sfm_where_every_clip_fails_exits_non_zero(small_clips, tmp_path):
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+
+    r = CliRunner().invoke(app, ["build-sfm", str(small_clips[2]), "--out", str(tmp_path / "d"),
+                                 "--matcher", "sift", "-q"])
+    assert r.exit_code == 2, r.output
+    assert "failed noise_c0000" in r.output and "no pairs were produced (1 unit(s) failed" in r.output
+    assert verify_dataset(tmp_path / "d")  # and what it left never verifies
+    r = CliRunner().invoke(app, ["build-sfm", str(small_clips[0]), "--out", str(tmp_path / "e"),
+                                 "--workers", "-1"])
+    assert r.exit_code == 2 and "--workers must be at least 1, got -1" in r.output
+
+
 # ---------------------------------------------------------------- unit tests
 
 

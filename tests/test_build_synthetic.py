@@ -155,15 +155,19 @@ def test_elastic_labels_are_exact(sources, tmp_path):
 
 
 def test_impossible_overlap_is_bounded_and_reported(sources, tmp_path):
-    cfg = _cfg(min_overlap=1.01, max_retries=3)
+    cfg = _cfg(min_overlap=1.0, max_retries=3)
     man = build_synthetic(sources[:3], tmp_path / "never", cfg)
     assert man["totals"]["pairs"] == 0
     assert len(man["failures"]) == 3 and failed_pairs(man) == 6
     assert "no acceptable warp" in man["failures"][0]["reason"]
     res = CliRunner().invoke(app, ["build-synthetic", str(sources[0]), "--out", str(tmp_path / "never_cli"),
-                                   "--size", "64", "--min-overlap", "1.01", "--max-retries", "2", "-q"])
+                                   "--size", "64", "--min-overlap", "1.0", "--max-retries", "2", "-q"])
     assert res.exit_code == 2
     assert "no pairs were produced" in res.stderr and "Traceback" not in res.output
+    assert verify_dataset(tmp_path / "never_cli")  # the empty dataset it leaves never verifies
+    res = CliRunner().invoke(app, ["build-synthetic", str(sources[0]), "--out", str(tmp_path / "o2"),
+                                   "--min-overlap", "2"])
+    assert res.exit_code == 2 and "must be in [0, 1], got 2.0" in res.output
 
 
 def test_cli_build_and_bad_source(sources, tmp_path):
@@ -182,6 +186,13 @@ def test_cli_build_and_bad_source(sources, tmp_path):
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and "does not exist" in lines[0]
     assert "Traceback" not in res.output
+    # One bad source among good ones: the others are built, the bad one is listed, the exit is non-zero.
+    res = runner.invoke(app, ["build-synthetic", str(sources[0]), str(tmp_path / "missing"), "--out",
+                              str(tmp_path / "some"), "--size", "64", "--pairs-per-image", "1", "-q"])
+    assert res.exit_code == 2, res.output
+    assert f"failed input {tmp_path / 'missing'}: source" in res.output
+    assert "error: 1 input(s) failed (listed above)" in res.output
+    assert load_manifest(tmp_path / "some")["totals"]["pairs"] == 1 and verify_dataset(tmp_path / "some") == []
 
 
 def test_recipe_holds_every_key_with_its_default():

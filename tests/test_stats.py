@@ -93,6 +93,15 @@ def test_cli_table_json_markdown_plots(datasets, tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 1000
 
 
+def test_one_bad_dataset_does_not_hide_the_others(datasets, tmp_path):
+    syn, _ = datasets
+    res = CliRunner().invoke(app, ["stats", str(syn), str(tmp_path / "nope")])
+    assert res.exit_code == 2
+    assert "synthetic" in res.stdout and "total" in res.stdout
+    assert f"failed {tmp_path / 'nope'}: {tmp_path / 'nope'} is not an EndoMix dataset" in res.output
+    assert res.output.strip().splitlines()[-1] == "error: 1 of 2 datasets failed (listed above)"
+
+
 def test_not_a_dataset(tmp_path):
     with pytest.raises(InputError):
         dataset_stats([tmp_path])

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, run, table
+from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, finish_build, run, table
 from endomix.errors import InputError
 
 
@@ -105,10 +105,12 @@ def register(app: typer.Typer) -> None:
             )
             man = build_depth(sources, out, cfg)
             if json_out:
-                emit_json({"dataset": str(out), "totals": man["totals"], "failures": man["failures"]})
+                emit_json({"dataset": str(out), "totals": man["totals"], "failures": man["failures"],
+                           "failed_inputs": man.get("input_failures", [])})
             else:
                 typer.echo(table([{"dataset": str(out), **man["totals"], "failures": len(man["failures"])}]))
                 for f in man["failures"]:
                     typer.echo(f"  failed {f['unit']}: {f['reason']}", err=True)
+            finish_build(man, out)
 
         run(body, verbose, quiet)

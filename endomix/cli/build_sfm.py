@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, run, table
+from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, finish_build, run, table
 
 _Opt = typer.Option
 Clips = Annotated[list[Path], typer.Argument(help="Clip folders or clips roots (from `endomix clip`).")]
@@ -67,7 +67,7 @@ def register(app: typer.Typer) -> None:
                 "matcher": matcher, "weights": weights, "max_gap": max_gap, "camera": camera,
                 "domain": domain, "seed": seed, "device": device,
             }, section=section)
-            ex = ExecutorConfig(kind=executor, workers=max(1, workers),  # type: ignore[arg-type]
+            ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]
                                 ray_address=ray_address)
             man = build_sfm([str(c) for c in clips], out, cfg, ex)
             rows = [{"clip": s["file"], "pairs": s["pairs"], "correspondences": s["correspondences"],
@@ -75,6 +75,7 @@ def register(app: typer.Typer) -> None:
             if json_out:
                 emit_json({"out": str(out), "totals": man["totals"], "failures": man["failures"],
                            "shards": rows})
+                finish_build(man, out)
                 return
             typer.echo(table(rows))
             t = man["totals"]
@@ -82,5 +83,6 @@ def register(app: typer.Typer) -> None:
                        f"{t['correspondences']} correspondences; {len(man['failures'])} clip(s) failed")
             for f in man["failures"]:
                 typer.echo(f"  failed {f['unit']}: {f['reason']}")
+            finish_build(man, out)
 
         run(body, verbose, quiet)

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, run
+from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, finish_build, run
 
 OptInt = int | None
 OptFloat = float | None
@@ -53,7 +53,6 @@ def register(app: typer.Typer) -> None:
 
         def body() -> None:
             from endomix.config import load_config
-            from endomix.errors import InputError
             from endomix.labels.synthetic import SyntheticConfig, build_synthetic, failed_pairs
 
             overrides = {
@@ -72,7 +71,7 @@ def register(app: typer.Typer) -> None:
                 "out": str(out), "shards": len(man["shards"]), "clips": t["clips"], "frames": t["frames"],
                 "pairs": t["pairs"], "correspondences": t["correspondences"],
                 "requested_pairs": man["synthetic"]["requested_pairs"], "failed_pairs": failed_pairs(man),
-                "failed_units": len(man["failures"]),
+                "failed_units": len(man["failures"]), "failed_inputs": man.get("input_failures", []),
             }
             if json_out:
                 emit_json(summary)
@@ -81,9 +80,6 @@ def register(app: typer.Typer) -> None:
                            f"{t['clips']} source frames in {len(man['shards'])} shard(s); "
                            f"{summary['failed_pairs']} of {summary['requested_pairs']} pairs skipped, "
                            f"{summary['failed_units']} source(s) failed")
-            if t["pairs"] == 0:
-                first = man["failures"][0]["reason"] if man["failures"] else "unknown"
-                raise InputError(f"no pairs were produced ({len(man['failures'])} source(s) failed; "
-                                 f"first: {first})")
+            finish_build(man, out)
 
         run(body, verbose, quiet)

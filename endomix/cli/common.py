@@ -64,6 +64,23 @@ def run(fn: Callable[[], Any], verbose: bool = False, quiet: bool = False) -> An
         raise typer.Exit(1) from None
 
 
+def finish_build(man: dict[str, Any], out: Any) -> None:
+    """End a build command: list inputs that failed, and exit non-zero if any did or nothing was built.
+
+    Called after the summary is printed, so the user sees what was built before the error line.
+    """
+    bad = man.get("input_failures") or []
+    for f in bad:
+        typer.echo(f"failed input {f['input']}: {f['error']}", err=True)
+    if man["totals"]["pairs"] == 0:
+        fails = man.get("failures") or []
+        first = f"; first: {fails[0]['reason']}" if fails else ""
+        raise EndomixError(f"no pairs were produced ({len(fails)} unit(s) failed{first}); {out} holds nothing "
+                           "usable")
+    if bad:
+        raise EndomixError(f"{len(bad)} input(s) failed (listed above); the others were built into {out}")
+
+
 def emit_json(obj: Any) -> None:
     """Write one JSON object on stdout."""
     sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")

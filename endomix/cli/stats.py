@@ -27,16 +27,33 @@ def register(app: typer.Typer) -> None:
         """
 
         def body() -> None:
+            from endomix.errors import EndomixError, InputError
             from endomix.report.stats import COLUMNS, dataset_stats, stats_rows, write_plots
+            from endomix.shards.reader import check_checksums
 
-            stats = dataset_stats(datasets)
+            good, failed = [], []
+            for d in datasets:  # one bad dataset must not hide the others' numbers
+                try:
+                    check_checksums(d)
+                    good.append(d)
+                except EndomixError as exc:
+                    failed.append({"dataset": str(d), "error": str(exc)})
+            if not good:
+                raise InputError(failed[0]["error"] if len(failed) == 1 else
+                                 f"all {len(failed)} datasets failed; first: {failed[0]['error']}")
+            stats = dataset_stats(good)
             if plots is not None:
-                stats["plots"] = [str(p) for p in write_plots(datasets, plots)]
+                stats["plots"] = [str(p) for p in write_plots(good, plots)]
+            stats["failed"] = failed
             if json_out:
                 emit_json(stats)
             elif markdown:
                 typer.echo(markdown_table(stats_rows(stats), COLUMNS))
             else:
                 typer.echo(table(stats_rows(stats), COLUMNS))
+            for f in failed:
+                typer.echo(f"failed {f['dataset']}: {f['error']}", err=True)
+            if failed:
+                raise InputError(f"{len(failed)} of {len(datasets)} datasets failed (listed above)")
 
         run(body, verbose, quiet)

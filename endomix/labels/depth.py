@@ -242,17 +242,28 @@ def _open(unit: dict[str, Any], cfg: DepthLabelConfig):
     )
 
 
-def plan_units(sources: list[str | Path], cfg: DepthLabelConfig) -> list[dict[str, Any]]:
-    """Open every source once and cut it into chunk work units (JSON-able dicts)."""
+def plan_units(sources: list[str | Path], cfg: DepthLabelConfig,
+               failures: list[dict[str, str]] | None = None) -> list[dict[str, Any]]:
+    """Open every source once and cut it into chunk work units (JSON-able dicts).
+
+    With a ``failures`` list, a source that cannot be opened is appended there as ``{"input",
+    "error"}`` and the others go on; without one, the first bad source raises.
+    """
     units: list[dict[str, Any]] = []
     used: set[str] = set()
     for src in sources:
         p = Path(src)
-        if not p.exists():
-            raise InputError(f"source not found: {p}")
-        seq = _open({"format": cfg.format, "path": str(p)}, cfg)
-        if seq.n_frames < 2:
-            raise InputError(f"{p}: {seq.n_frames} frame(s); a sequence needs at least 2")
+        try:
+            if not p.exists():
+                raise InputError(f"source not found: {p}")
+            seq = _open({"format": cfg.format, "path": str(p)}, cfg)
+            if seq.n_frames < 2:
+                raise InputError(f"{p}: {seq.n_frames} frame(s); a sequence needs at least 2")
+        except InputError as exc:
+            if failures is None:
+                raise
+            failures.append({"input": str(p), "error": str(exc)})
+            continue
         name, k = seq.name, 2
         while name in used:  # two sources with one folder name must not share clip ids
             name, k = f"{seq.name}-{k}", k + 1
@@ -393,11 +404,16 @@ def build_depth(
 
     if not sources:
         raise InputError("no sources given; pass one or more sequence folders")
-    units = plan_units(sources, cfg)
+    input_failures: list[dict[str, str]] = []
+    units = plan_units(sources, cfg, failures=input_failures)
+    if not units and input_failures:
+        raise InputError(f"all {len(input_failures)} source(s) failed; first: {input_failures[0]['error']}")
     log.info("%d sequence(s), %d clip(s) to label", len(sources), len(units))
     spec = BuildSpec(
         command=command,
-        config=to_dict(cfg),
+        # Execution options (workers, executor) never change the bytes, so they stay out of the build
+        # key: a resume with another worker count is the same build.
+        config={k: v for k, v in to_dict(cfg).items() if k not in ("workers", "executor")},
         seed=cfg.seed,
         units_per_shard=cfg.units_per_shard,
         encoding=cfg.encoding,
@@ -410,4 +426,5 @@ def build_depth(
         cfg,
         spec,
         executor=ExecutorConfig(kind=cfg.executor, workers=cfg.workers),
+        extra_manifest={"input_failures": input_failures},
     )

@@ -86,13 +86,14 @@ def video_frame_count(path: Path) -> int:
     return n
 
 
-def collect_sources(paths: list[str | Path], domain: str = "synthetic", video_stride: int = 10
-                    ) -> list[dict[str, Any]]:
+def collect_sources(paths: list[str | Path], domain: str = "synthetic", video_stride: int = 10,
+                    failures: list[dict[str, str]] | None = None) -> list[dict[str, Any]]:
     """Work units (one per source frame) for every path, in the order given.
 
     A path may be a clip folder or a clips root (``endomix clip`` output), a folder of images, one
     image, or one video (every ``video_stride``-th frame). Unit ids are numbered in order, so they
-    are unique within a build.
+    are unique within a build. With a ``failures`` list, a bad path is appended there as
+    ``{"input", "error"}`` and the others go on; without one, the first bad path raises.
     """
     if video_stride < 1:
         raise InputError(f"--video-stride must be at least 1, got {video_stride}")
@@ -100,37 +101,49 @@ def collect_sources(paths: list[str | Path], domain: str = "synthetic", video_st
         raise InputError("no sources given; pass clip folders, image folders, images or videos")
     raw: list[dict[str, Any]] = []
     for given in paths:
-        p = Path(given)
-        if not p.exists():
-            raise InputError(f"source {p} does not exist; pass clip folders, image folders, images or videos")
-        p = p.resolve()
-        if p.is_dir() and (_is_clip_folder(p) or _is_clips_root(p)):
-            from endomix.ingest.clips import find_clips, load_clip
-
-            for found in find_clips([p]):
-                clip = found if hasattr(found, "clip_id") else load_clip(found)
-                for i in range(0, _clip_len(clip), video_stride):
-                    raw.append({"kind": "clip", "path": str(clip.path), "index": i,
-                                "name": f"{clip.clip_id}_f{i:06d}"})
-        elif p.is_dir():
-            images = _images_in(p)
-            if not images:
-                raise InputError(f"folder {p} holds no images ({', '.join(IMAGE_EXTS)}) and no clips")
-            raw += [{"kind": "image", "path": str(f), "index": 0, "name": f.stem} for f in images]
-        elif p.suffix.lower() in IMAGE_EXTS:
-            raw.append({"kind": "image", "path": str(p), "index": 0, "name": p.stem})
-        elif p.suffix.lower() in VIDEO_EXTS:
-            n = video_frame_count(p)
-            raw += [{"kind": "video", "path": str(p), "index": i, "name": f"{p.stem}_f{i:06d}"}
-                    for i in range(0, n, video_stride)]
-        else:
-            raise InputError(f"source {p} is not a folder, an image ({', '.join(IMAGE_EXTS)}) or a video "
-                             f"({', '.join(VIDEO_EXTS)})")
+        try:
+            raw += _source_units(Path(given), video_stride)
+        except InputError as exc:
+            if failures is None:
+                raise
+            log.debug("source %s failed: %s", given, exc)
+            failures.append({"input": str(given), "error": str(exc)})
     units = []
     for i, r in enumerate(raw):
         name = r.pop("name")
         units.append({"id": f"{i:06d}_{_safe(name)}", **r, "domain": domain})
     return units
+
+
+def _source_units(p: Path, video_stride: int) -> list[dict[str, Any]]:
+    """The raw units (before numbering) of one source path."""
+    raw: list[dict[str, Any]] = []
+    if not p.exists():
+        raise InputError(f"source {p} does not exist; pass clip folders, image folders, images or videos")
+    p = p.resolve()
+    if p.is_dir() and (_is_clip_folder(p) or _is_clips_root(p)):
+        from endomix.ingest.clips import find_clips, load_clip
+
+        for found in find_clips([p]):
+            clip = found if hasattr(found, "clip_id") else load_clip(found)
+            for i in range(0, _clip_len(clip), video_stride):
+                raw.append({"kind": "clip", "path": str(clip.path), "index": i,
+                            "name": f"{clip.clip_id}_f{i:06d}"})
+    elif p.is_dir():
+        images = _images_in(p)
+        if not images:
+            raise InputError(f"folder {p} holds no images ({', '.join(IMAGE_EXTS)}) and no clips")
+        raw += [{"kind": "image", "path": str(f), "index": 0, "name": f.stem} for f in images]
+    elif p.suffix.lower() in IMAGE_EXTS:
+        raw.append({"kind": "image", "path": str(p), "index": 0, "name": p.stem})
+    elif p.suffix.lower() in VIDEO_EXTS:
+        n = video_frame_count(p)
+        raw += [{"kind": "video", "path": str(p), "index": i, "name": f"{p.stem}_f{i:06d}"}
+                for i in range(0, n, video_stride)]
+    else:
+        raise InputError(f"source {p} is not a folder, an image ({', '.join(IMAGE_EXTS)}) or a video "
+                         f"({', '.join(VIDEO_EXTS)})")
+    return raw
 
 
 def _read_image(path: str) -> np.ndarray:

@@ -108,8 +108,8 @@ class SyntheticConfig:
             raise InputError(f"area_ratio must be [lo, hi] with 0 < lo <= 1 <= hi, got {[lo, hi]}")
         if self.max_anisotropy < 1:
             raise InputError(f"max_anisotropy must be >= 1, got {self.max_anisotropy}")
-        if self.min_overlap < 0:
-            raise InputError(f"min_overlap must be >= 0, got {self.min_overlap}")
+        if not 0 <= self.min_overlap <= 1:
+            raise InputError(f"min_overlap is a share of the FOV and must be in [0, 1], got {self.min_overlap}")
         if self.max_retries < 1:
             raise InputError(f"max_retries must be at least 1, got {self.max_retries}")
         if self.images_per_shard < 1:
@@ -418,9 +418,13 @@ def build_synthetic(sources: list[str | Path], out: str | Path, cfg: SyntheticCo
     """Build (or resume) a synthetic-pair dataset in ``out`` from source paths; returns the manifest.
 
     The manifest's ``synthetic`` entry holds ``requested_pairs`` (units x pairs_per_image) and
-    ``source_units``; :func:`failed_pairs` gives requested minus written pairs.
+    ``source_units``; :func:`failed_pairs` gives requested minus written pairs. A source path that
+    cannot be read is listed in ``input_failures`` and the others are built.
     """
-    units = collect_sources(list(sources), cfg.domain, cfg.video_stride)
+    input_failures: list[dict[str, str]] = []
+    units = collect_sources(list(sources), cfg.domain, cfg.video_stride, failures=input_failures)
+    if not units and input_failures:
+        raise InputError(f"all {len(input_failures)} source(s) failed; first: {input_failures[0]['error']}")
     spec = BuildSpec(command="build-synthetic", config=build_config_dict(cfg), seed=cfg.seed,
                      units_per_shard=cfg.images_per_shard, encoding=cfg.encoding,
                      jpeg_quality=cfg.jpeg_quality)
@@ -428,7 +432,8 @@ def build_synthetic(sources: list[str | Path], out: str | Path, cfg: SyntheticCo
     return build_dataset(out, units, produce_synthetic, cfg, spec,
                          ExecutorConfig(kind=cfg.executor, workers=cfg.workers),
                          extra_manifest={"synthetic": {"requested_pairs": requested,
-                                                       "source_units": len(units)}})
+                                                       "source_units": len(units)},
+                                         "input_failures": input_failures})
 
 
 def failed_pairs(manifest: dict[str, Any]) -> int:
