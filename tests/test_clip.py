@@ -486,3 +486,25 @@ def test_folder_of_videos_duplicate_stems_and_repeated_inputs(tmp_path):
     assert rep.clips == ["case_c0000", "other_c0000", "case-2_c0000"] and rep.failures == []
     assert Path(load_clip(out / "case-2_c0000").source) == (tmp_path / "b" / "case.avi").resolve()
     assert [p.name for p in find_clips([out, out / "other_c0000"])] == rep.clips
+
+
+def test_consumers_refuse_an_interrupted_clip_run(tmp_path, caplog):
+    from endomix.labels.synthetic import SyntheticConfig, build_synthetic
+
+    out = tmp_path / "out"
+    make_clips([small_video(tmp_path / "vid.avi", n=40)], out, ClipConfig(seconds=1, fps=10))
+    assert len(find_clips(out)) == 4
+    # Killed before its last step: clip folders are there, the completion index is not.
+    (out / "clips.json").rename(tmp_path / "clips.json")
+    with pytest.raises(InputError, match=r"holds 4 clip\(s\) but no clips.json: its `endomix clip` run did not"):
+        find_clips(out)
+    with pytest.raises(InputError, match="did not finish"):
+        build_synthetic([out], tmp_path / "syn", SyntheticConfig(size=32))
+    # A finished run whose clips were partly deleted afterwards: a warning names what is missing.
+    (tmp_path / "clips.json").rename(out / "clips.json")
+    import shutil
+
+    shutil.rmtree(out / "vid_c0002")
+    with caplog.at_level(logging.WARNING, logger="endomix"):
+        assert len(find_clips(out)) == 3
+    assert "1 clip(s) listed in clips.json are missing, used the other 3: vid_c0002" in caplog.text

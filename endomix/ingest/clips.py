@@ -230,7 +230,8 @@ def load_clip(path: str | Path) -> Clip:
 def find_clips(paths: list[str | Path] | str | Path) -> list[Path]:
     """Clip folders from clip folders and/or clips roots (a root's ``clips.json`` order, else sorted).
 
-    A root without ``clips.json`` (an interrupted run) yields its complete clip folders.
+    A root without ``clips.json`` (an interrupted run) is refused: its clip folders may be a part
+    of the input only. A ``clips.json`` whose clips are partly missing gives a warning naming them.
     """
     if isinstance(paths, (str, Path)):
         paths = [paths]
@@ -248,9 +249,8 @@ def find_clips(paths: list[str | Path] | str | Path) -> list[Path]:
                 raise InputError(f"{p / 'clips.json'} lists no complete clips; see its failures and re-run")
             missing = [cid for cid in index.get("clips", []) if not (p / cid / "clip.json").is_file()]
             if missing:
-                log.warning(
-                    "%s: %d clips listed in clips.json are missing (e.g. %s)", p, len(missing), missing[0]
-                )
+                log.warning("%s: %d clip(s) listed in clips.json are missing, used the other %d: %s", p,
+                            len(missing), len(found), ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""))
         elif p.is_dir():
             found = sorted(
                 (c for c in p.iterdir() if not c.name.startswith(".") and (c / "clip.json").is_file()),
@@ -258,6 +258,10 @@ def find_clips(paths: list[str | Path] | str | Path) -> list[Path]:
             )
             if not found:
                 raise InputError(f"no clips found in {p}; make them with endomix clip VIDEO --out {p}")
+            # clips.json is written last: without it the clip run that made these was interrupted, and
+            # using what is there would silently build on part of the input.
+            raise InputError(f"{p} holds {len(found)} clip(s) but no clips.json: its `endomix clip` run did "
+                             "not finish; re-run that command to complete it (or pass clip folders one by one)")
         else:
             raise InputError(f"clip folder or clips root not found: {p}")
         for f in found:
