@@ -236,3 +236,24 @@ def test_config_file_and_flag_override(tmp_path):
     recipe.write_text("[simulate]\nframez = 2\n")
     res = CliRunner().invoke(_cli_app(), ["simulate", "--out", str(tmp_path / "c"), "--config", str(recipe)])
     assert res.exit_code == 2
+
+
+def test_overwrite_replaces_only_what_simulate_wrote(tmp_path):
+    tiny = SimulateConfig(frames=2, size=32, seed=0, scene="colon", video=False)
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work")
+    with pytest.raises(InputError, match="not written by endomix simulate"):
+        simulate(mine, tiny, overwrite=True)
+    assert (mine / "thesis.tex").read_text() == "years of work"
+    out = tmp_path / "sim"
+    simulate(out, tiny)
+    assert (out / ".endomix-simulate").is_file()
+    simulate(out, tiny, overwrite=True)  # its own output is replaced
+    (out / "frames" / "keep.txt").write_text("a note")
+    with pytest.raises(InputError, match=r"holds files endomix simulate did not write \(frames/keep.txt\)"):
+        simulate(out, tiny, overwrite=True)
+    assert (out / "frames" / "keep.txt").is_file()
+    res = CliRunner().invoke(_cli_app(), ["simulate", "--out", str(mine), "--frames", "2", "--size", "32",
+                                          "--overwrite", "--no-video"])
+    assert res.exit_code == 2 and (mine / "thesis.tex").exists()

@@ -191,6 +191,8 @@ def simulate(
         raise InputError(
             f"output path {out_dir} exists and is not a folder; remove it or choose another --out"
         )
+    if out_dir.exists():
+        _check_replaceable(out_dir)
     t0 = time.perf_counter()
     sim = build(cfg)
     t_build = time.perf_counter() - t0
@@ -236,8 +238,29 @@ def simulate(
     return summary
 
 
+MARKER = ".endomix-simulate"  # written into every output: --overwrite replaces only folders holding it
+_WRITTEN = {MARKER, "frames", "depth.npy", "video.mp4", "cam_from_world.npy", "K.txt", "fov_mask.png",
+            "meta.json"}
+
+
+def _check_replaceable(out_dir: Path) -> None:
+    """Refuse to replace a folder that this command did not write, or that holds anything else."""
+    names = {p.name for p in out_dir.iterdir()}
+    if names and MARKER not in names:
+        raise InputError(f"--overwrite refuses to delete {out_dir}: it was not written by endomix simulate (no "
+                         f"{MARKER} marker); remove it yourself or choose another --out")
+    other = sorted(names - _WRITTEN)
+    frames = out_dir / "frames"
+    if frames.is_dir():
+        other += [f"frames/{p.name}" for p in sorted(frames.iterdir()) if not p.name.endswith(".png")]
+    if other:
+        raise InputError(f"--overwrite refuses to delete {out_dir}: it holds files endomix simulate did not "
+                         f"write ({', '.join(other[:3])}); move them or choose another --out")
+
+
 def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
     cfg = sim.cfg
+    (tmp / MARKER).write_text("written by endomix simulate; --overwrite may replace this folder\n")
     n, s = cfg.frames, cfg.size
     depth = np.lib.format.open_memmap(tmp / "depth.npy", mode="w+", dtype=np.float32, shape=(n, s, s))
     writer = None
