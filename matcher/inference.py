@@ -36,6 +36,7 @@ from torch import Tensor
 from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.geometry import erode_mask, scale_points
+from endomix.imagefiles import imread
 
 log = logging.getLogger(__name__)
 
@@ -195,7 +196,7 @@ def model_input_size(model: torch.nn.Module, cfg: MatchConfig) -> int:
 
 def read_image(path: str | Path) -> np.ndarray:
     """An image file as RGB uint8 (H, W, 3)."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"cannot read image {path}; pass a PNG or JPEG file")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -203,7 +204,7 @@ def read_image(path: str | Path) -> np.ndarray:
 
 def read_mask(path: str | Path) -> np.ndarray:
     """A 0/255 mask PNG as bool (H, W)."""
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    m = imread(path, cv2.IMREAD_GRAYSCALE)
     if m is None:
         raise InputError(f"cannot read mask {path}; pass a PNG with 0 outside and 255 inside the FOV")
     return m > 127

@@ -27,6 +27,7 @@ import numpy as np
 
 from endomix.config import to_dict
 from endomix.errors import InputError
+from endomix.imagefiles import imread, imwrite
 from endomix.ingest.decode import (
     IMAGE_EXTS,
     VIDEO_EXTS,
@@ -171,7 +172,7 @@ class Clip:
         if not 0 <= i < self.n_frames:
             raise IndexError(f"frame {i} outside clip {self.clip_id} of {self.n_frames} frames")
         p = self.frame_path(i)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        img = imread(p, cv2.IMREAD_COLOR)
         if img is None:
             raise InputError(f"cannot read {p}; the clip is damaged, re-run endomix clip")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -184,7 +185,7 @@ class Clip:
     def fov_mask(self) -> np.ndarray:
         """The field-of-view mask, bool (H, W), true = inside."""
         p = self.path / "fov_mask.png"
-        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        m = imread(p, cv2.IMREAD_GRAYSCALE)
         if m is None:
             raise InputError(f"cannot read {p}; the clip is damaged, re-run endomix clip")
         return m > 127
@@ -464,7 +465,7 @@ def _clip_complete(folder: Path, expect: dict[str, Any]) -> bool:
 
 def _write_png(path: Path, rgb_or_gray: np.ndarray, compression: int) -> None:
     img = rgb_or_gray if rgb_or_gray.ndim == 2 else cv2.cvtColor(rgb_or_gray, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
+    if not imwrite(path, img, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
         raise InputError(f"cannot write {path} (disk full or no permission?)")
 
 

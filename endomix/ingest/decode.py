@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.imagefiles import imread, video_path
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +110,7 @@ def open_image_folder(folder: Path, source_fps: float) -> FrameSource:
     files = list_images(folder)
     if not files:
         raise InputError(f"folder {folder} holds no images ({', '.join(IMAGE_EXTS)}) to read as a sequence")
-    first = cv2.imread(str(files[0]), cv2.IMREAD_UNCHANGED)
+    first = imread(files[0], cv2.IMREAD_UNCHANGED)
     if first is None:
         raise InputError(f"cannot read image {files[0]} (corrupt or unsupported)")
     h, w = first.shape[:2]
@@ -122,7 +123,7 @@ def _image_frames(src: FrameSource, decode: DecodePredicate) -> Iterator[tuple[f
         if decode is not None and not decode(i):
             yield i / fps, None
             continue
-        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        img = imread(f, cv2.IMREAD_UNCHANGED)
         if img is None:
             raise InputError(f"cannot read image {f} (corrupt or unsupported); remove it or fix it")
         if (img.shape[1], img.shape[0]) != src.size:
@@ -154,7 +155,7 @@ def open_video(path: Path, backend: str = "auto") -> FrameSource:
 
 
 def _probe_opencv(path: Path, require_timestamps: bool) -> FrameSource:
-    cap = cv2.VideoCapture(str(path))
+    cap = cv2.VideoCapture(video_path(path))
     try:
         if not cap.isOpened():
             raise InputError("OpenCV cannot open it")
@@ -189,7 +190,7 @@ def _probe_opencv(path: Path, require_timestamps: bool) -> FrameSource:
 
 
 def _opencv_frames(path: Path, decode: DecodePredicate) -> Iterator[tuple[float, np.ndarray | None]]:
-    cap = cv2.VideoCapture(str(path))
+    cap = cv2.VideoCapture(video_path(path))
     if not cap.isOpened():
         raise InputError(f"OpenCV cannot open {path}")
     try:
@@ -221,7 +222,7 @@ def _import_av():
 def _probe_pyav(path: Path) -> FrameSource:
     av = _import_av()
     try:
-        with av.open(str(path)) as container:
+        with av.open(video_path(path)) as container:
             if not container.streams.video:
                 raise InputError("the file has no video stream")
             stream = container.streams.video[0]
@@ -242,7 +243,7 @@ def _pyav_frames(
 ) -> Iterator[tuple[float, np.ndarray | None]]:
     av = _import_av()
     step = 1.0 / nominal_fps if nominal_fps else 1.0 / 30.0
-    with av.open(str(path)) as container:
+    with av.open(video_path(path)) as container:
         stream = container.streams.video[0]
         start = stream.start_time
         # Timestamps relative to the stream start, as OpenCV's CAP_PROP_POS_MSEC reports them.

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.imagefiles import imread, video_path
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ def _clip_mask(clip: Any) -> np.ndarray:
 
 def video_frame_count(path: Path) -> int:
     """Number of decodable frames of a video (counted by grabbing, since headers can be wrong)."""
-    cap = cv2.VideoCapture(str(path))
+    cap = cv2.VideoCapture(video_path(path))
     if not cap.isOpened():
         raise InputError(f"cannot open video {path}; check the file or convert it to mp4")
     n = 0
@@ -147,7 +148,7 @@ def _source_units(p: Path, video_stride: int) -> list[dict[str, Any]]:
 
 
 def _read_image(path: str) -> np.ndarray:
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    img = imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"cannot read image {path}")
     return _to_rgb(img)
@@ -164,7 +165,7 @@ def _to_rgb(img: np.ndarray) -> np.ndarray:
 
 
 def _read_video_frame(path: str, index: int) -> np.ndarray:
-    cap = cv2.VideoCapture(path)
+    cap = cv2.VideoCapture(video_path(path))
     if not cap.isOpened():
         raise InputError(f"cannot open video {path}")
     try:

@@ -31,6 +31,7 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.geometry import relative_pose, rotation_angle_deg, scale_intrinsics, scale_points
+from endomix.imagefiles import imwrite
 from endomix.labels.depth import reproject, sample_depth_checked, target_checks
 from endomix.shards.reader import decode_frame, load_manifest, open_shard
 
@@ -559,7 +560,7 @@ def _colours(n: int) -> np.ndarray:
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
     tmp = path.with_name("." + path.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+    if not imwrite(tmp, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise InputError(f"could not write {path}")
     tmp.replace(path)
 

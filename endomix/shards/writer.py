@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.imagefiles import printable
 from endomix.shards.format import FRAME_ENCODINGS, SCHEMA, SCHEMA_VERSION, ClipRecord
 
 _DS_KW: dict[str, Any] = {"track_times": False}
@@ -88,7 +89,7 @@ class ShardWriter:
         fcpl.set_obj_track_times(False)
         fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
         fapl.set_libver_bounds(h5py.h5f.LIBVER_V110, h5py.h5f.LIBVER_LATEST)
-        fid = h5py.h5f.create(str(self.tmp).encode(), h5py.h5f.ACC_TRUNC, fcpl=fcpl, fapl=fapl)
+        fid = h5py.h5f.create(os.fsencode(self.tmp), h5py.h5f.ACC_TRUNC, fcpl=fcpl, fapl=fapl)
         self._file = h5py.File(fid)
         self._clips = _group(self._file, "clips")
         return self
@@ -132,7 +133,8 @@ class ShardWriter:
             g.create_dataset("homographies", data=np.asarray(rec.homographies, dtype=np.float64), **_DS_KW)
         g.attrs["domain"] = rec.domain
         g.attrs["label_type"] = rec.label_type
-        g.attrs["source"] = rec.source
+        # HDF5 strings are UTF-8: a source path with undecodable bytes is stored with them as \xNN.
+        g.attrs["source"] = printable(rec.source) if rec.source else ""
         g.attrs["frame_encoding"] = self.encoding
         g.attrs["height"] = h
         g.attrs["width"] = w

@@ -24,6 +24,7 @@ import numpy as np
 from endomix import __version__
 from endomix.config import to_dict
 from endomix.errors import InputError
+from endomix.imagefiles import imwrite, video_path
 from endomix.progress import progress
 from endomix.simulate.camera import camera_rays, fov_mask, fov_radius_px, intrinsics
 from endomix.simulate.config import SimulateConfig
@@ -193,6 +194,8 @@ def simulate(
         )
     if out_dir.exists():
         _check_replaceable(out_dir)
+    if cfg.video:
+        video_path(out_dir)  # refuse a path OpenCV's video writer cannot take before rendering anything
     t0 = time.perf_counter()
     sim = build(cfg)
     t_build = time.perf_counter() - t0
@@ -267,7 +270,7 @@ def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
     video = None
     if cfg.video:
         writer = cv2.VideoWriter(
-            str(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), float(cfg.fps), (s, s)
+            video_path(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), float(cfg.fps), (s, s)
         )
         if not writer.isOpened():
             raise InputError(
@@ -278,7 +281,7 @@ def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
         frames = render_frames(sim, range(n), threads)
         for i, rgb, dep in progress(frames, desc="simulate", total=n, unit="frame"):
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-            if not cv2.imwrite(str(tmp / "frames" / f"{i:06d}.png"), bgr):
+            if not imwrite(tmp / "frames" / f"{i:06d}.png", bgr):
                 raise InputError(f"could not write frame {i} under {tmp}; check disk space and permissions")
             depth[i] = dep
             if writer is not None:
@@ -290,7 +293,7 @@ def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
     del depth
     np.save(tmp / "cam_from_world.npy", sim.trajectory.cam_from_world.astype(np.float64))
     np.savetxt(tmp / "K.txt", sim.K, fmt="%.12g")
-    cv2.imwrite(str(tmp / "fov_mask.png"), sim.mask.astype(np.uint8) * 255)
+    imwrite(tmp / "fov_mask.png", sim.mask.astype(np.uint8) * 255)
     # meta.json last: its presence (with "complete": true) marks a finished clip.
     (tmp / "meta.json").write_text(json.dumps(_meta(sim, video), indent=2) + "\n")
     return video

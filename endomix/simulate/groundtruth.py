@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.imagefiles import imread
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,7 +35,7 @@ class GroundTruth:
 
     def image(self, i: int) -> np.ndarray:
         """Frame ``i`` as RGB uint8 (H,W,3)."""
-        bgr = cv2.imread(str(self.frame_paths[i]), cv2.IMREAD_COLOR)
+        bgr = imread(self.frame_paths[i], cv2.IMREAD_COLOR)
         if bgr is None:
             raise InputError(
                 f"cannot read frame {self.frame_paths[i]}; the ground-truth folder is incomplete"
@@ -83,7 +84,7 @@ def load_ground_truth(path: str | Path, mmap: bool = False) -> GroundTruth:
         )
     if K.shape != (3, 3):
         raise InputError(f"{root / 'K.txt'} must hold a 3x3 matrix, got shape {K.shape}")
-    mask = cv2.imread(str(root / "fov_mask.png"), cv2.IMREAD_GRAYSCALE)
+    mask = imread(root / "fov_mask.png", cv2.IMREAD_GRAYSCALE)
     if mask is None or mask.shape != (h, w):
         got = None if mask is None else mask.shape
         raise InputError(f"{root / 'fov_mask.png'} must be a {h}x{w} grey image to match depth, got {got}")

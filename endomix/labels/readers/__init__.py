@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.imagefiles import imread
 
 FORMATS = ("simcol3d", "c3vd", "endoslam", "generic")
 
@@ -196,7 +197,7 @@ def require_file(path: Path, what: str) -> Path:
 
 def read_rgb(path: Path) -> np.ndarray:
     """Read an image file as RGB uint8; 16-bit images are reduced to their high byte."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"cannot read image {path}; is it a valid image file?")
     if img.dtype == np.uint16:
@@ -212,7 +213,7 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_raw(path: Path) -> np.ndarray:
     """Read an image file with its own dtype and channels (depth images)."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"cannot read depth image {path}; is it a valid image file?")
     return img
@@ -235,7 +236,7 @@ def read_matrix_txt(path: Path, what: str = "intrinsics") -> np.ndarray:
 
 def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     """A 0/255 PNG mask as bool, checked against the frame shape (H, W)."""
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    m = imread(path, cv2.IMREAD_GRAYSCALE)
     if m is None:
         raise InputError(f"cannot read mask {path}")
     if m.shape != shape:
