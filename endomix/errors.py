@@ -16,3 +16,7 @@ class InputError(EndomixError):
 
 class MissingDependencyError(EndomixError):
     """An optional package or a weights file is not available."""
+
+
+class DiskFullError(EndomixError):
+    """The output's file system is full; the message names it and about how much room is needed."""

@@ -262,3 +262,44 @@ def test_domain_filter(tmp_path):
     _build(tmp_path / "d")
     assert len(ShardDataset(tmp_path / "d", domains=["other"])) == 0
     assert ShardDataset(tmp_path / "d").domains == ["dom"]
+
+
+def test_disk_full_is_one_line_leaves_no_tmp_and_resumes_byte_identical(tmp_path, monkeypatch, capsys):
+    import errno
+
+    import typer
+
+    import endomix.shards.writer as W
+    from endomix.cli.common import run
+
+    good = [s["sha256"] for s in _build(tmp_path / "ref")["shards"]]
+    out = tmp_path / "d"
+    # 1) Too little room for the next clip: refused before HDF5 writes anything (run() = the CLI boundary).
+    real_usage = W.shutil.disk_usage
+    monkeypatch.setattr(W.shutil, "disk_usage", lambda p: real_usage(p)._replace(free=50_000))
+    with pytest.raises(typer.Exit) as ex:
+        run(lambda: _build(out))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert ex.value.exit_code == 2 and len(err) == 1
+    assert err[0].startswith(f"error: no space left on {W.mount_point(out)} (needed about ")
+    assert " MB, 0.0 MB free)" in err[0]
+    monkeypatch.undo()
+    # 2) The disk fills during a write (ENOSPC from HDF5) in the second shard.
+    real_create = W.h5py.Group.create_dataset
+    calls = {"corr": 0}
+
+    def create(self, name, *a, **kw):
+        if name == "corr":
+            calls["corr"] += 1
+            if calls["corr"] == 4:
+                raise OSError(errno.ENOSPC, "Can't write data (file write failed: errno = 28)")
+        return real_create(self, name, *a, **kw)
+
+    monkeypatch.setattr(W.h5py.Group, "create_dataset", create)
+    with pytest.raises(W.DiskFullError, match=r"^no space left on .* \(needed about [\d.]+ MB"):
+        _build(out)
+    assert sorted(p.name for p in out.glob("shard-*")) == ["shard-00000.h5"]  # no .tmp, no half shard
+    assert not (out / "manifest.json").exists()
+    monkeypatch.undo()
+    # 3) Room again: the same command resumes and writes the bytes of an uninterrupted build.
+    assert [s["sha256"] for s in _build(out)["shards"]] == good

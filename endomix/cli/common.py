@@ -54,6 +54,15 @@ def run(fn: Callable[[], Any], verbose: bool = False, quiet: bool = False) -> An
         raise typer.Exit(130) from None
     except typer.Exit:
         raise
+    except OSError as exc:
+        if verbose:
+            raise
+        msg = _os_error_line(exc)
+        if msg is None:
+            typer.echo(f"error: unexpected OSError: {exc} (re-run with --verbose for the traceback)", err=True)
+            raise typer.Exit(1) from None
+        typer.echo(f"error: {msg}", err=True)
+        raise typer.Exit(2) from None
     except Exception as exc:  # noqa: BLE001 - the CLI boundary turns every failure into one line
         if verbose:
             raise
@@ -62,6 +71,23 @@ def run(fn: Callable[[], Any], verbose: bool = False, quiet: bool = False) -> An
             f"error: unexpected {type(exc).__name__}: {msg} (re-run with --verbose for the traceback)", err=True
         )
         raise typer.Exit(1) from None
+
+
+def _os_error_line(exc: OSError) -> str | None:
+    """One line for the OSErrors a user can fix (full disk, permissions, a file where a folder belongs)."""
+    import errno
+
+    where = exc.filename if exc.filename is not None else "the output"
+    if exc.errno == errno.ENOSPC:
+        from endomix.shards.writer import mount_point
+
+        return (f"no space left on {mount_point(where if exc.filename else '.')} while writing {where}; free "
+                "some space, then re-run the same command to resume")
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"cannot write {where}: {exc.strerror}; fix its permissions or choose another --out"
+    if exc.errno in (errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+        return f"{where}: {exc.strerror}; choose another path"
+    return None
 
 
 def finish_build(man: dict[str, Any], out: Any) -> None:

@@ -8,8 +8,10 @@ same bytes.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -17,11 +19,41 @@ import cv2
 import h5py
 import numpy as np
 
-from endomix.errors import InputError
+from endomix.errors import DiskFullError, InputError
 from endomix.imagefiles import printable
 from endomix.shards.format import FRAME_ENCODINGS, SCHEMA, SCHEMA_VERSION, ClipRecord
 
 _DS_KW: dict[str, Any] = {"track_times": False}
+_MB = 1 << 20
+_HEADROOM = 2 * _MB  # HDF5 metadata, the manifest and the sidecar need a little room beyond the data
+
+
+def mount_point(path: str | Path) -> str:
+    """The mount point of the file system holding ``path`` (or its nearest existing parent)."""
+    p = Path(os.path.abspath(path))
+    while not p.exists():
+        p = p.parent
+    dev = p.stat().st_dev
+    while p.parent != p and p.parent.stat().st_dev == dev:
+        p = p.parent
+    return str(p)
+
+
+def disk_full(path: str | Path, needed: int) -> DiskFullError:
+    """The one-line error for a full file system under ``path``."""
+    free = shutil.disk_usage(mount_point(path)).free
+    return DiskFullError(f"no space left on {mount_point(path)} (needed about {_mb(needed)} MB, {_mb(free)} MB "
+                         "free); free some space or use another --out, then re-run the same command to resume")
+
+
+def _mb(n: int) -> str:
+    return f"{n / _MB:.1f}" if n < 10 * _MB else f"{n / _MB:.0f}"
+
+
+def is_no_space(exc: BaseException) -> bool:
+    """Whether an OSError (h5py reports HDF5 write failures as OSError) means the disk is full."""
+    return isinstance(exc, OSError) and (exc.errno == errno.ENOSPC or "errno = 28" in str(exc)
+                                         or "No space left" in str(exc))
 
 
 def encode_frame(img: np.ndarray, encoding: str, jpeg_quality: int = 95) -> np.ndarray:
@@ -95,20 +127,46 @@ class ShardWriter:
         return self
 
     def add_clip(self, rec: ClipRecord) -> None:
-        """Validate and write one clip record."""
+        """Validate and write one clip record.
+
+        Refuses with :class:`DiskFullError` before writing when the file system has clearly too little
+        room for the clip, and turns a write that fails for lack of space into the same error.
+        """
         rec.validate()
         assert self._clips is not None, "use ShardWriter as a context manager"
         if rec.clip_id in self._clips:
             raise InputError(f"duplicate clip id {rec.clip_id!r} in one shard")
+        encoded = (None if self.encoding == "raw"
+                   else [encode_frame(f, self.encoding, self.jpeg_quality) for f in rec.frames])
+        needed = self._estimate(rec, encoded)
+        if shutil.disk_usage(self.tmp.parent).free < needed + _HEADROOM:
+            raise disk_full(self.tmp, needed + _HEADROOM + self.tmp.stat().st_size)
+        try:
+            self._write_clip(rec, encoded)
+        except OSError as exc:
+            if is_no_space(exc):
+                raise disk_full(self.tmp, needed + _HEADROOM + self.tmp.stat().st_size) from None
+            raise
+
+    @staticmethod
+    def _estimate(rec: ClipRecord, encoded: list[np.ndarray] | None) -> int:
+        """Bytes the clip will take: frames as encoded, masks as gzip leaves them (about 1/16), labels."""
+        n, (h, w) = len(rec.frames), rec.frames[0].shape[:2]
+        frames = sum(len(b) for b in encoded) if encoded is not None else n * h * w * 3
+        labels = sum(len(c) for c in rec.correspondences) * 16 + len(rec.pairs) * 8 * 12 + n * 256
+        return int(frames + n * h * w // 16 + labels)
+
+    def _write_clip(self, rec: ClipRecord, encoded: list[np.ndarray] | None) -> None:
+        assert self._clips is not None
         g = _group(self._clips, rec.clip_id)
         n = len(rec.frames)
         h, w = rec.frames[0].shape[:2]
-        if self.encoding == "raw":
+        if encoded is None:
             g.create_dataset("frames", data=np.stack(rec.frames), chunks=(1, h, w, 3), **_DS_KW)
         else:
             ds = g.create_dataset("frames", shape=(n,), dtype=h5py.vlen_dtype(np.uint8), **_DS_KW)
-            for i, f in enumerate(rec.frames):
-                ds[i] = encode_frame(f, self.encoding, self.jpeg_quality)
+            for i, buf in enumerate(encoded):
+                ds[i] = buf
         masks = np.stack([np.asarray(m, dtype=bool) for m in rec.fov_masks]).astype(np.uint8)
         g.create_dataset("fov_masks", data=masks, chunks=(1, h, w), compression="gzip", compression_opts=4,
                          **_DS_KW)
@@ -154,9 +212,28 @@ class ShardWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         assert self._file is not None
         if exc_type is not None:
-            self._file.close()
-            self.tmp.unlink(missing_ok=True)
+            self._discard()
             return
+        try:
+            self._finish()
+        except OSError as exc:
+            size = self.tmp.stat().st_size if self.tmp.exists() else 0
+            self._discard()
+            if is_no_space(exc):
+                raise disk_full(self.tmp, size + _HEADROOM) from None
+            raise
+
+    def _discard(self) -> None:
+        """Close and delete the temporary file after a failure: nothing half-written stays behind."""
+        assert self._file is not None
+        try:
+            self._file.close()
+        except Exception:  # noqa: BLE001 - closing after a failed write may fail too; the file goes anyway
+            pass
+        self.tmp.unlink(missing_ok=True)
+
+    def _finish(self) -> None:
+        assert self._file is not None
         a = self._file.attrs
         a["schema"] = SCHEMA
         a["schema_version"] = SCHEMA_VERSION
