@@ -39,10 +39,14 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"checkpoint {path} not found; pass a run folder holding last.pt or a .pt file")
+    if path.stat().st_size == 0:
+        raise InputError(f"checkpoint {path} is empty (0 bytes: an interrupted copy or download?); pass the "
+                         "complete file")
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is a user error here
-        raise InputError(f"cannot read checkpoint {path}: {str(exc).splitlines()[0]}") from None
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise InputError(f"cannot read checkpoint {path}: {first}") from None
     if not isinstance(state, dict) or "model" not in state:
         raise InputError(f"{path} is not an EndoMatcher training checkpoint (no 'model' entry)")
     if int(state.get("format", 0)) > CHECKPOINT_FORMAT:
@@ -89,8 +93,50 @@ def load_model_from_checkpoint(path: str | Path, device: str | torch.device = "c
     except (KeyError, TypeError, json.JSONDecodeError):
         raise InputError(f"{path} has no model config; it is not an `endomix train` checkpoint") from None
     model = EndoMatcher(mcfg)
-    model.load_state_dict(state["model"])
+    load_weights(model, state["model"], path)
     return model.to(device).eval(), state
+
+
+def load_weights(model: torch.nn.Module, weights: Any, path: str | Path) -> None:
+    """``model.load_state_dict(weights)``, or one line saying what does not fit and which preset it looks like."""
+    if not isinstance(weights, dict):
+        raise InputError(f"{path}: its 'model' entry is not a state dict; it is not an `endomix train` checkpoint")
+    mismatch = _mismatch(model.state_dict(), weights)
+    if mismatch is None:
+        model.load_state_dict(weights)
+        return
+    like = _closest_preset(weights)
+    raise InputError(f"{path}: the weights do not fit the model ({mismatch}); they look like "
+                     f"{like}; pass a checkpoint of that model, or the matching --preset/recipe")
+
+
+def _mismatch(expected: dict[str, Any], got: dict[str, Any]) -> str | None:
+    missing = [k for k in expected if k not in got]
+    extra = [k for k in got if k not in expected]
+    shapes = [k for k in expected if k in got and tuple(getattr(got[k], "shape", ())) != tuple(expected[k].shape)]
+    if not (missing or extra or shapes):
+        return None
+    parts = [f"{len(v)} {what}, e.g. {v[0]}" for v, what in ((missing, "missing"), (extra, "unexpected"),
+                                                              (shapes, "with other shapes")) if v]
+    return "; ".join(parts)
+
+
+def _closest_preset(weights: dict[str, Any]) -> str:
+    """The preset whose parameter names and shapes agree with most of ``weights`` (built on the meta device)."""
+    from matcher.model import PRESETS, EndoMatcher
+
+    best, best_score = None, 0.0
+    for name, cfg in PRESETS.items():
+        with torch.device("meta"):
+            sd = EndoMatcher(cfg).state_dict()
+        same = sum(1 for k, v in sd.items() if k in weights and tuple(getattr(weights[k], "shape", ())) ==
+                   tuple(v.shape))
+        score = same / max(len(sd), len(weights))
+        if score > best_score:
+            best, best_score = name, score
+    if best is None or best_score < 0.5:
+        return "no EndoMatcher preset (another model's weights?)"
+    return f"preset '{best}' ({100 * best_score:.0f}% of its tensors agree)"
 
 
 def resolve_resume(path: str | Path) -> Path:

@@ -52,6 +52,7 @@ from endomix.shards import ShardDataset
 from matcher.checkpoint import (  # noqa: F401 - load_model_from_checkpoint is re-exported
     load_checkpoint,
     load_model_from_checkpoint,
+    load_weights,
     resolve_resume,
     rng_state,
     save_checkpoint,
@@ -749,7 +750,7 @@ class Trainer:
                     f"--resume: the recipe differs from the one {self.out} was trained with "
                     f"(keys {diff}); resume with the same recipe and --seed, or start a new --out"
                 )
-            self.model.load_state_dict(state["model"])
+            load_weights(self.model, state["model"], resolve_resume(self.out))
             self.progress = Progress(**state["progress"])
             self.resume_state = state
             log.info(

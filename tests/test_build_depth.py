@@ -245,3 +245,15 @@ def test_one_bad_sequence_does_not_stop_the_others_and_workers_do_not_change_the
     assert r.exit_code == 2 and "different inputs or settings" not in r.output, r.output
     again = json.loads((out / "manifest.json").read_text())
     assert [s["sha256"] for s in again["shards"]] == [s["sha256"] for s in first["shards"]]
+
+
+def test_an_empty_depth_file_is_named_in_one_line(tmp_path):
+    from endomix.simulate import load_ground_truth
+
+    src = write_generic(tmp_path / "seq", n=3)
+    (src / "depth.npy").write_bytes(b"")
+    r = CliRunner().invoke(app, ["build-depth", str(src), "--format", "generic", "--out", str(tmp_path / "d")])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert f"{src / 'depth.npy'} is not a readable .npy file (it is empty, 0 bytes)" in r.output
+    with pytest.raises(InputError, match=r"cannot read .*depth.npy: it is empty, 0 bytes"):
+        load_ground_truth(src)

@@ -44,6 +44,22 @@ def test_run_turns_errors_into_one_line_and_exit_codes(capsys):
     assert err.count("\n") == 0 and "ZeroDivisionError" in err and "--verbose" in err
     with pytest.raises(ZeroDivisionError):  # --verbose keeps the traceback
         run(_raise(ZeroDivisionError("x")), verbose=True)
+    # OSErrors a user can fix (a read-only output, a full disk, a file in the way) are one line, exit 2.
+    import errno
+
+    for exc, text in [
+        (OSError(errno.EROFS, "Read-only file system", "/data/out/x.h5"),
+         "error: cannot write /data/out/x.h5: Read-only file system; fix its permissions or choose another --out"),
+        (PermissionError(errno.EACCES, "Permission denied", "/data/out"),
+         "error: cannot write /data/out: Permission denied; fix its permissions or choose another --out"),
+        (OSError(errno.ENOSPC, "No space left on device", "/"),
+         "error: no space left on / while writing /; free some space, then re-run the same command to resume"),
+        (FileExistsError(errno.EEXIST, "File exists", "/data/out"),
+         "error: /data/out: File exists; choose another path"),
+    ]:
+        with pytest.raises(typer.Exit) as e:
+            run(_raise(exc))
+        assert e.value.exit_code == 2 and capsys.readouterr().err.strip() == text
 
 
 def test_table_aligns_columns():

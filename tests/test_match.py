@@ -193,6 +193,36 @@ def test_cli_match_errors(bladder_frames):
     assert r.exit_code == 2 and "not found" in r.output
 
 
+def test_bad_checkpoints_and_outputs_are_one_line_errors(tmp_path, bladder_frames):
+    from endomix.errors import InputError
+    from matcher.checkpoint import load_checkpoint, load_model_from_checkpoint, save_checkpoint
+    from matcher.model import config_dict, get_config
+
+    a, b = str(bladder_frames[0]), str(bladder_frames[1])
+    runner = CliRunner()
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(InputError, match="is empty"):
+        load_checkpoint(tmp_path / "empty.pt")
+    r = runner.invoke(app, ["match", a, b, "--checkpoint", str(tmp_path / "empty.pt")])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and "is empty (0 bytes" in r.output
+    # Tiny weights stored with the base model's config: say what does not fit and what they look like.
+    good = torch.load(save_random_checkpoint(tmp_path / "tiny.pt", img_size=64), weights_only=True)
+    save_checkpoint(tmp_path / "wrong.pt", {"model": good["model"],
+                                            "model_config": json.dumps(config_dict(get_config("base")))})
+    with pytest.raises(InputError, match=r"do not fit the model \(.*with other shapes.*look like preset 'tiny' "
+                                         r"\(9\d% of its tensors agree\)"):
+        load_model_from_checkpoint(tmp_path / "wrong.pt")
+    r = runner.invoke(app, ["match", a, b, "--checkpoint", str(tmp_path / "wrong.pt")])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    (tmp_path / "file").write_text("x")
+    r = runner.invoke(app, ["match", "--sequence", str(bladder_frames[0].parent), "--preset", "tiny",
+                            "--random-weights", "--out", str(tmp_path / "file")])
+    assert r.exit_code == 2 and "is an existing file, but a folder is written there" in r.output
+    r = runner.invoke(app, ["train", "--config", str(REPO / "pipelines" / "train_demo.toml"), "--data",
+                            str(tmp_path), "--out", str(tmp_path / "file")])
+    assert r.exit_code == 2 and "is an existing file, but a folder is written there" in r.output
+
+
 def test_seed_matcher_loads_a_checkpoint(tmp_path, pair):
     from endomix.labels.sfm.matchers import DenseMatcher
     from endomix.labels.sfm.matchers import MatchResult as SfmMatchResult

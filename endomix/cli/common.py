@@ -90,6 +90,15 @@ def _os_error_line(exc: OSError) -> str | None:
     return None
 
 
+def check_out_folder(out: Any, flag: str = "--out") -> None:
+    """Refuse an output folder path that names an existing file, before any work starts."""
+    from pathlib import Path
+
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise EndomixError(f"{flag} {out} is an existing file, but a folder is written there; choose another "
+                           "path")
+
+
 def finish_build(man: dict[str, Any], out: Any) -> None:
     """End a build command: list inputs that failed, and exit non-zero if any did or nothing was built.
 

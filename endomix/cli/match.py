@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, run, table
+from endomix.cli.common import JsonOut, Quiet, Verbose, check_out_folder, emit_json, run, table
 
 
 def register(app: typer.Typer) -> None:
@@ -77,6 +77,8 @@ def register(app: typer.Typer) -> None:
                 raise InputError("pass either two images (A.png B.png) or --sequence DIR")
             if images and len(images) != 2:
                 raise InputError(f"pass exactly two images, got {len(images)}")
+            if sequence is not None:
+                check_out_folder(out)
             if out_format not in ("npz", "h5"):
                 raise InputError(f"--format must be npz or h5, got {out_format!r}")
             if checkpoint is not None and random_weights:

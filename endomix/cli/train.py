@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, run, table
+from endomix.cli.common import JsonOut, Quiet, Verbose, check_out_folder, emit_json, run, table
 
 
 def register(app: typer.Typer) -> None:
@@ -68,6 +68,7 @@ def register(app: typer.Typer) -> None:
             from matcher.model import count_parameters
             from matcher.train import RunOptions, Trainer, load_train_config
 
+            check_out_folder(out)
             datasets = [*(data or []), *(extra_data or [])]
             if not datasets:
                 raise InputError("no training data: pass one or more datasets with --data")

@@ -67,12 +67,18 @@ def load_ground_truth(path: str | Path, mmap: bool = False) -> GroundTruth:
         raise InputError(f"{root / 'meta.json'} is not valid JSON: {exc}") from None
     if not isinstance(meta, dict):
         raise InputError(f"{root / 'meta.json'} must hold a JSON object")
-    try:
-        depth = np.load(root / "depth.npy", mmap_mode="r" if mmap else None, allow_pickle=False)
-        poses = np.load(root / "cam_from_world.npy", allow_pickle=False)
-        K = np.loadtxt(root / "K.txt", dtype=np.float64, ndmin=2)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read the arrays in {root}: {exc}") from None
+    arrays = {}
+    for name in ("depth.npy", "cam_from_world.npy", "K.txt"):
+        try:
+            if name == "K.txt":
+                arrays[name] = np.loadtxt(root / name, dtype=np.float64, ndmin=2)
+            else:
+                arrays[name] = np.load(root / name, mmap_mode="r" if mmap and name == "depth.npy" else None,
+                                       allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty or truncated .npy
+            why = "it is empty, 0 bytes" if (root / name).stat().st_size == 0 else exc
+            raise InputError(f"cannot read {root / name}: {why}") from None
+    depth, poses, K = arrays["depth.npy"], arrays["cam_from_world.npy"], arrays["K.txt"]
     if depth.ndim != 3 or depth.dtype.kind != "f":
         raise InputError(
             f"{root / 'depth.npy'} must be a float (N,H,W) array, got {depth.dtype} {depth.shape}"

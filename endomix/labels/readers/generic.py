@@ -58,10 +58,15 @@ def open_sequence(
     depth_path = require_file(folder / "depth.npy", "depth")
     try:
         depth = np.load(depth_path, mmap_mode="r")
-    except (ValueError, OSError) as exc:
-        raise InputError(f"{depth_path} is not a readable .npy file ({exc})") from None
+    except (ValueError, OSError, EOFError) as exc:  # EOFError: an empty or truncated file
+        why = "it is empty, 0 bytes" if depth_path.stat().st_size == 0 else exc
+        raise InputError(f"{depth_path} is not a readable .npy file ({why})") from None
     pose_path = require_file(folder / "cam_from_world.npy", "poses")
-    T = np.load(pose_path)
+    try:
+        T = np.load(pose_path)
+    except (ValueError, OSError, EOFError) as exc:
+        why = "it is empty, 0 bytes" if pose_path.stat().st_size == 0 else exc
+        raise InputError(f"{pose_path} is not a readable .npy file ({why})") from None
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise InputError(f"{pose_path}: expected (N,4,4), got {T.shape}")
     n = len(ids)
