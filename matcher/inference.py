@@ -237,6 +237,8 @@ def natural_sorted(paths: list[Path]) -> list[Path]:
 def sequence_images(folder: str | Path) -> list[Path]:
     """The images of a sequence folder (or of its ``frames/`` subfolder, a clip), in natural order."""
     d = Path(folder)
+    if not d.exists():
+        raise InputError(f"--sequence {d} not found; check the path")
     if not d.is_dir():
         raise InputError(f"--sequence {d} is not a folder of images")
     if (d / "frames").is_dir():

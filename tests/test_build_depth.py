@@ -257,3 +257,12 @@ def test_an_empty_depth_file_is_named_in_one_line(tmp_path):
     assert f"{src / 'depth.npy'} is not a readable .npy file (it is empty, 0 bytes)" in r.output
     with pytest.raises(InputError, match=r"cannot read .*depth.npy: it is empty, 0 bytes"):
         load_ground_truth(src)
+
+
+def test_a_missing_source_is_reported_as_missing_not_as_a_file(tmp_path):
+    for fmt in ("c3vd", "generic", "simcol3d", "endoslam"):
+        with pytest.raises(InputError, match=r"source .*nope not found; check the path"):
+            get_reader(fmt)(tmp_path / "nope")
+    (tmp_path / "f.txt").write_text("x")
+    with pytest.raises(InputError, match="is a file, not a folder"):
+        get_reader("c3vd")(tmp_path / "f.txt")

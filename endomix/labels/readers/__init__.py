@@ -195,6 +195,15 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+def require_folder(path: Path, what: str) -> Path:
+    """``path`` if it is a folder, else a one-line InputError saying whether it is missing or a file."""
+    if not path.exists():
+        raise InputError(f"{what} {path} not found; check the path")
+    if not path.is_dir():
+        raise InputError(f"{what} {path} is a file, not a folder; pass the sequence folder")
+    return path
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """Read an image file as RGB uint8; 16-bit images are reduced to their high byte."""
     img = imread(path, cv2.IMREAD_UNCHANGED)

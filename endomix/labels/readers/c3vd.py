@@ -40,6 +40,7 @@ from endomix.labels.readers import (
     read_matrix_txt,
     read_rgb,
     require_file,
+    require_folder,
 )
 
 DEPTH_SCALE = 100.0 / 65535.0  # raw uint16 -> mm
@@ -72,8 +73,7 @@ def open_sequence(
 ) -> DepthSequence:
     """Open one C3VD sequence folder."""
     folder = Path(path)
-    if not folder.is_dir():
-        raise InputError(f"C3VD source {folder} is not a folder")
+    require_folder(folder, "C3VD source")
     ids, frame_paths = numbered_frames(
         folder,
         r"(\d+)_color\.png",

@@ -38,6 +38,7 @@ from endomix.labels.readers import (
     read_matrix_txt,
     read_rgb,
     require_file,
+    require_folder,
     unity_cam_from_world,
 )
 
@@ -83,8 +84,7 @@ def open_sequence(
 ) -> DepthSequence:
     """Open one EndoSLAM synthetic sequence folder (holding Frames/, Pixelwise Depths/, Poses/)."""
     folder = Path(path)
-    if not folder.is_dir():
-        raise InputError(f"EndoSLAM source {folder} is not a folder")
+    require_folder(folder, "EndoSLAM source")
     ids, frame_paths = numbered_frames(
         folder / "Frames",
         r"image_(\d+)\.(?:png|jpg)",

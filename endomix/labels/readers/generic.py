@@ -31,6 +31,7 @@ from endomix.labels.readers import (
     read_matrix_txt,
     read_rgb,
     require_file,
+    require_folder,
 )
 
 
@@ -46,8 +47,7 @@ def open_sequence(
 ) -> DepthSequence:
     """Open a generic-layout folder."""
     folder = Path(path)
-    if not folder.is_dir():
-        raise InputError(f"generic source {folder} is not a folder")
+    require_folder(folder, "generic source")
     ids, frame_paths = numbered_frames(
         folder / "frames",
         r"(\d+)\.png",

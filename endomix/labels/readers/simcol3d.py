@@ -40,6 +40,7 @@ from endomix.labels.readers import (
     read_matrix_txt,
     read_rgb,
     require_file,
+    require_folder,
     unity_cam_from_world,
 )
 
@@ -111,8 +112,7 @@ def open_sequence(
 ) -> DepthSequence:
     """Open one SimCol3D sequence folder (the one holding FrameBuffer_*.png and Depth_*.png)."""
     folder = Path(path)
-    if not folder.is_dir():
-        raise InputError(f"SimCol3D source {folder} is not a folder")
+    require_folder(folder, "SimCol3D source")
     ids, frame_paths = numbered_frames(
         folder,
         r"FrameBuffer_(\d+)\.png",
