@@ -195,13 +195,31 @@ def test_audit_cli_json_plots_overlay_and_errors(tmp_path):
         (tmp_path / "ov").glob("*_points.png")
     )
     img = cv2.imread(str(next((tmp_path / "ov").glob("*_pair*.png"))))
-    assert img.shape == (96, 256, 3)
+    # Two 128x96 frames enlarged 3x (readable at >= 720 px wide) under a 62 px title and legend.
+    assert img.shape == (62 + 3 * 96, 3 * 256, 3)
+    head = img[:62]
+    assert (head.min(axis=2) > 200).sum() > 500  # light title text on the dark header
+    legend = head[44:54, 6:166]
+    assert len(np.unique(legend.reshape(-1, 3), axis=0)) > 100  # the colour-order bar
+    pts = cv2.imread(str(next((tmp_path / "ov").glob("*_points.png"))))
+    assert pts.shape[1] == 6 * 128 and (pts[:44].min(axis=2) > 200).sum() > 300
     r = runner.invoke(app, ["audit", str(ds)])  # no ground truth: density and coverage only
     assert r.exit_code == 0 and "overall" in r.output
     r = runner.invoke(app, ["audit", str(tmp_path / "nothing"), "--ground-truth", str(gt_dir)])
     assert r.exit_code == 2 and "manifest.json" in r.output and len(r.output.strip().splitlines()) == 1
     with pytest.raises(InputError, match="frames"):
         audit_dataset(ds, [write_generic(tmp_path / "short", n=5)], AuditConfig())
+
+
+def test_audit_of_a_synthetic_dataset_against_ground_truth_says_why_not(tmp_path, bladder_frames):
+    from endomix.labels.synthetic import SyntheticConfig, build_synthetic
+
+    _, gt_dir, _, _ = make_fake_sfm(tmp_path)
+    build_synthetic(bladder_frames[:1], tmp_path / "syn", SyntheticConfig(size=64, pairs_per_image=1))
+    r = CliRunner().invoke(app, ["audit", str(tmp_path / "syn"), "--ground-truth", str(gt_dir)])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "is synthetic" in r.output and "no ground truth to audit it against" in r.output
+    assert "rebuild" not in r.output
 
 
 def test_audit_of_depth_labels_on_a_simulated_sequence(tmp_path):

@@ -109,3 +109,21 @@ def test_not_a_dataset(tmp_path):
     assert res.exit_code != 0
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and "not an EndoMix dataset" in lines[0]
+
+
+def test_count_histograms_have_integer_bins_and_plain_ticks():
+    from endomix.report.stats import count_histogram, integer_bins
+
+    values = np.array([2000, 2000, 2001, 2003, 2007, 2012])
+    edges = integer_bins(values)
+    assert edges[0] == 1999.5 and edges[-1] >= 2012.5 and set(np.diff(edges)) == {1.0}
+    wide = integer_bins(np.arange(0, 1000))
+    assert len(wide) - 1 <= 40 and set(np.diff(wide)) == {25.0} and wide[0] == -0.5
+    fig = count_histogram(values, "correspondences per pair", "t")
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    assert ax.xaxis.get_major_formatter().get_offset() == ""  # was "+2e3"
+    labels = [t.get_text().replace("\u2212", "-") for t in ax.get_xticklabels() if t.get_text()]
+    assert labels and all(s.lstrip("-").isdigit() and int(s) >= 1990 for s in labels), labels
+    ylabels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    assert all(s.isdigit() for s in ylabels), ylabels

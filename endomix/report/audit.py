@@ -147,6 +147,12 @@ def gt_frame_indices(clip: ClipData) -> np.ndarray:
     if sfi is None:
         if clip.label_type == "depth":
             return clip.frame_ids.astype(np.int64)
+        if clip.label_type == "synthetic":
+            raise InputError(
+                f"clip {clip.clip_id} is synthetic: warps of one frame, labelled exactly by their homography, "
+                "so there is no ground truth to audit it against; run audit without --ground-truth (density, "
+                "coverage, --overlays), or audit an SfM or depth dataset"
+            )
         raise InputError(
             f"clip {clip.clip_id}: its provenance has no source_frame_indices, so its frames "
             "cannot be matched to the ground truth; rebuild it with a current endomix"
@@ -565,6 +571,36 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
     tmp.replace(path)
 
 
+_OVERLAY_MIN_WIDTH = 720  # small frames are enlarged so the title and legend stay readable
+_INK, _PAPER = (235, 235, 235), (32, 32, 32)
+
+
+def _titled(canvas: np.ndarray, lines: list[str], legend: bool) -> np.ndarray:
+    """``canvas`` under a dark header with one text line each, and optionally the colour-order legend."""
+    font, scale, step = cv2.FONT_HERSHEY_SIMPLEX, 0.45, 18
+    w = canvas.shape[1]
+    head = np.full((step * len(lines) + (26 if legend else 8), w, 3), _PAPER, np.uint8)
+    for k, text in enumerate(lines):
+        cv2.putText(head, text, (6, step * (k + 1)), font, scale, _INK, 1, cv2.LINE_AA)
+    if legend:
+        y = step * len(lines) + 8
+        bar = _colours(160)
+        for i, col in enumerate(bar):
+            head[y:y + 10, 6 + i] = col
+        cv2.putText(head, "label colour: top row of the source ... bottom row (a line out of order is suspect)",
+                    (172, y + 9), font, 0.4, _INK, 1, cv2.LINE_AA)
+    return np.concatenate([head, canvas], axis=0)
+
+
+def _enlarged(img: np.ndarray, k: int) -> np.ndarray:
+    return img if k == 1 else cv2.resize(img, None, fx=k, fy=k, interpolation=cv2.INTER_NEAREST)
+
+
+def _scaled(xy: np.ndarray, k: int) -> np.ndarray:
+    # Integer pixel centres: pixel x covers [x-0.5, x+0.5], so after a k-fold enlargement its centre is k*x + (k-1)/2.
+    return xy * k + (k - 1) / 2.0
+
+
 def write_overlays(
     dataset: str | Path, out_dir: str | Path, max_pairs: int = 8, max_lines: int = 150, seed: int = 0
 ) -> list[Path]:
@@ -584,13 +620,15 @@ def write_overlays(
         for p in _pick_pairs(len(clip.pairs), max_pairs, rng):
             s, t = (int(v) for v in clip.pairs[p])
             c = clip.corr_of(p)
+            total = len(c)
             if len(c) > max_lines:
                 c = c[np.sort(rng.choice(len(c), max_lines, replace=False))]
             c = c[np.lexsort((c[:, 0], c[:, 1]))]  # index runs top to bottom: crossings stand out
-            a, b = clip.read_frame(s), clip.read_frame(t)
+            k = max(1, int(np.ceil(_OVERLAY_MIN_WIDTH / (2 * clip.width))))
+            a, b = _enlarged(clip.read_frame(s), k), _enlarged(clip.read_frame(t), k)
             canvas = np.concatenate([a, b], axis=1).copy()
             w = a.shape[1]
-            for _k, (col, row) in enumerate(zip(_colours(len(c)), c, strict=False)):
+            for _k, (col, row) in enumerate(zip(_colours(len(c)), _scaled(c, k), strict=False)):
                 colour = tuple(int(v) for v in col)
                 p0 = (int(round(row[0])), int(round(row[1])))
                 p1 = (int(round(row[2])) + w, int(round(row[3])))
@@ -601,6 +639,11 @@ def write_overlays(
                 out
                 / f"{clip.clip_id}_pair{int(p):05d}_f{int(clip.frame_ids[s])}-{int(clip.frame_ids[t])}.png"
             )
+            shown = f"all {total}" if len(c) == total else f"{len(c)} of {total} (random subsample)"
+            canvas = _titled(canvas, [
+                f"{clip.clip_id} ({clip.domain}, {clip.label_type}) pair {int(p)}: "
+                f"frame {int(clip.frame_ids[s])} (left) -> frame {int(clip.frame_ids[t])} (right)",
+                f"{shown} labels drawn", ], legend=True)
             _write_png(path, canvas)
             written.append(path)
         pts: dict[int, list[np.ndarray]] = {}
@@ -610,11 +653,14 @@ def write_overlays(
             pts.setdefault(s, []).append(c[:, :2])
             pts.setdefault(t, []).append(c[:, 2:])
         for i in sorted(pts)[:max_pairs]:
-            img = clip.read_frame(i).copy()
+            k = max(1, int(np.ceil(_OVERLAY_MIN_WIDTH / clip.width)))
+            img = _enlarged(clip.read_frame(i), k).copy()
             xy = np.unique(np.rint(np.concatenate(pts[i])).astype(np.int64), axis=0)
-            for x, y in xy:
-                cv2.circle(img, (int(x), int(y)), 1, (0, 255, 0), -1)
+            for x, y in np.rint(_scaled(xy, k)).astype(np.int64):
+                cv2.circle(img, (int(x), int(y)), max(1, k // 2), (0, 255, 0), -1)
             path = out / f"{clip.clip_id}_frame{int(clip.frame_ids[i]):06d}_points.png"
+            img = _titled(img, [f"{clip.clip_id} ({clip.domain}) frame {int(clip.frame_ids[i])}",
+                                f"green: the {len(xy)} pixels holding a label point of any pair"], legend=False)
             _write_png(path, img)
             written.append(path)
     return written

@@ -130,6 +130,35 @@ def stats_rows(stats: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def integer_bins(values: np.ndarray, max_bins: int = 40) -> np.ndarray:
+    """Bin edges for integer counts: every bin spans a whole number of integers, centred on them."""
+    lo, hi = int(np.min(values)), int(np.max(values))
+    width = max(1, int(np.ceil((hi - lo + 1) / max_bins)))
+    return np.arange(lo, hi + width + 1, width) - 0.5
+
+
+def count_histogram(values: np.ndarray, label: str, title: str):
+    """A histogram figure of integer counts: integer bins and plain integer ticks (no '+2e3' offset)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator, ScalarFormatter
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    ax.hist(values, bins=integer_bins(values), color="#3a6ea5", edgecolor="white", linewidth=0.5)
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_locator(MaxNLocator(integer=True, nbins=8))
+        fmt = ScalarFormatter(useOffset=False)
+        fmt.set_scientific(False)
+        axis.set_major_formatter(fmt)
+    ax.set_xlabel(label)
+    ax.set_ylabel("pairs")
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
 def write_plots(datasets: list[str | Path], out_dir: str | Path) -> list[Path]:
     """PNG histograms per domain of correspondences per pair and (where defined) frame gap."""
     import matplotlib
@@ -147,17 +176,7 @@ def write_plots(datasets: list[str | Path], out_dir: str | Path) -> list[Path]:
             values = e[key]
             if not len(values):
                 continue
-            fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
-            if key == "gaps":
-                lo, hi = int(values.min()), int(values.max())
-                bins = np.arange(lo - 0.5, hi + 1.5) if hi - lo <= 60 else 40
-            else:
-                bins = min(40, max(1, len(np.unique(values))))
-            ax.hist(values, bins=bins, color="#3a6ea5")
-            ax.set_xlabel(label)
-            ax.set_ylabel("pairs")
-            ax.set_title(f"{name}: {label} ({len(values)} pairs)")
-            fig.tight_layout()
+            fig = count_histogram(values, label, f"{name}: {label} ({len(values)} pairs)")
             safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
             p = out / f"{safe}_{'corr_per_pair' if key == 'corr' else 'frame_gap'}.png"
             tmp = p.with_name(p.stem + ".tmp.png")
