@@ -14,6 +14,7 @@ COMMANDS = ["simulate", "clip", "build-synthetic", "build-depth", "build-sfm", "
 
 def test_every_stage_is_listed_in_data_flow_order():
     out = CliRunner().invoke(app, ["--help"], terminal_width=200).output
+    out = out[out.index("Commands"):]  # the list, not the overview paragraph above it
     positions = [out.index(f" {c} ") for c in COMMANDS]
     assert positions == sorted(positions)
     assert len(_COMMAND_MODULES) == len(COMMANDS)
@@ -66,3 +67,40 @@ def test_table_aligns_columns():
     text = table([{"a": 1, "bb": 2.5}, {"a": 100, "bb": "x"}])
     lines = text.splitlines()
     assert lines[0] == "a    bb" and lines[2] == "1    2.500" and lines[3] == "100  x"
+
+
+def _help_texts(command: str) -> list[str]:
+    """The help of every option and argument of ``command``, as written in the source."""
+    import click
+
+    group = typer.main.get_command(app)
+    cmd = group.get_command(click.Context(group), command)
+    return [p.help for p in cmd.params if getattr(p, "help", None)]
+
+
+def _flat(text: str) -> str:
+    for ch in "│╭╮╰╯─":
+        text = text.replace(ch, " ")
+    return " ".join(text.split())
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_option_help_is_shown_whole(command):
+    res = CliRunner().invoke(app, [command, "--help"], terminal_width=400, env={"COLUMNS": "400"})
+    shown = _flat(res.output)
+    texts = _help_texts(command)
+    assert texts
+    for text in texts:
+        plain = text.replace("\\[", "[")  # as written in the source (the CLI escapes "[" for Rich)
+        assert " ".join(plain.split()) in shown, (command, plain)
+    if command == "build-synthetic":  # the case that was eaten: "TOML recipe with a  table."
+        assert "TOML recipe with a [build_synthetic] table." in shown
+
+
+def test_version_and_top_level_example():
+    from endomix import __version__
+
+    res = CliRunner().invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"endomix {__version__}"
+    out = CliRunner().invoke(app, ["--help"], terminal_width=200, env={"COLUMNS": "200"}).output
+    assert "Example: endomix demo --out demo_out" in _flat(out) and "Stages, in the order data flows" in out

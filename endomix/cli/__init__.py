@@ -7,12 +7,16 @@ Heavy imports (torch, pycolmap) happen inside the commands, so ``endomix --help`
 from __future__ import annotations
 
 import importlib
+import typing
+from typing import Annotated
 
 import typer
+from typer.models import ArgumentInfo, OptionInfo
+
+from endomix import __version__
 
 app = typer.Typer(
     name="endomix",
-    help="Endo-Mix6 correspondence labels and EndoMatcher training for endoscopic image matching.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -21,12 +25,24 @@ app = typer.Typer(
 
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"endomix {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                          help="Print the EndoMix version and exit.")] = False,
+) -> None:
     """Endo-Mix6 correspondence labels and EndoMatcher training for endoscopic image matching.
 
     Stages, in the order data flows: simulate | clip -> build-synthetic | build-depth | build-sfm ->
     stats | verify | audit -> train -> match | eval. `endomix doctor` says what this machine can do.
+
+    Example: endomix demo --out demo_out  (the whole flow on simulated data, about 2.5 minutes on 2 CPU
+    cores; it prints each command it runs). Then: endomix COMMAND --help.
     """
 
 
@@ -49,6 +65,35 @@ _COMMAND_MODULES = [
 
 for _name in _COMMAND_MODULES:
     importlib.import_module(f"endomix.cli.{_name}").register(app)
+
+
+def _escape_markup(typer_app: typer.Typer) -> None:
+    """Escape Rich markup in every help text, so "[build_sfm]" or "[default]" is shown, not eaten as a tag.
+
+    Typer renders help through Rich, which reads square brackets as style tags and drops them. Help
+    strings are written as plain text, so they are escaped once here rather than by hand in each file.
+    """
+    from rich.markup import escape
+
+    seen: set[int] = set()  # option objects shared by several commands (--verbose ...) are escaped once
+    callbacks = [c.callback for c in typer_app.registered_commands] + [typer_app.registered_callback.callback]
+    for fn in callbacks:
+        if fn is None:
+            continue
+        if fn.__doc__:
+            fn.__doc__ = escape(fn.__doc__)
+        # String annotations (from __future__) would be evaluated again into fresh, unescaped objects:
+        # keep the evaluated ones.
+        hints = typing.get_type_hints(fn, include_extras=True)
+        for hint in hints.values():
+            for meta in getattr(hint, "__metadata__", ()):
+                if isinstance(meta, (OptionInfo, ArgumentInfo)) and meta.help and id(meta) not in seen:
+                    seen.add(id(meta))
+                    meta.help = escape(meta.help)
+        fn.__annotations__ = hints
+
+
+_escape_markup(app)
 
 
 def main() -> None:

@@ -46,7 +46,7 @@ def register(app: typer.Typer) -> None:
             bool | None, typer.Option("--strict/--no-strict", help="Fail (exit 2) if any input fails.")
         ] = None,
         config: Annotated[
-            Path | None, typer.Option(help="TOML recipe with a \\[clip] table; flags override it.")
+            Path | None, typer.Option(help="TOML recipe with a [clip] table; flags override it.")
         ] = None,
         json_out: JsonOut = False,
         verbose: Verbose = False,
