@@ -266,3 +266,11 @@ def test_a_missing_source_is_reported_as_missing_not_as_a_file(tmp_path):
     (tmp_path / "f.txt").write_text("x")
     with pytest.raises(InputError, match="is a file, not a folder"):
         get_reader("c3vd")(tmp_path / "f.txt")
+
+
+def test_size_n_is_the_long_side_as_everywhere(tmp_path):
+    src = write_c3vd(tmp_path / "seq", n=3)  # 64x48 frames
+    r = CliRunner().invoke(app, ["build-depth", str(src), "--format", "c3vd", "--out", str(tmp_path / "d"),
+                                 "--size", "32", "--max-gap", "1", "--points-per-pair", "20", "-q"])
+    assert r.exit_code == 0, r.output
+    assert ShardDataset(tmp_path / "d")[0].image_s.shape == (24, 32, 3)  # aspect kept, not 32x32

@@ -428,7 +428,7 @@ def test_endomatcher_slot_is_looked_up_lazily():
     except ImportError:
         has = False
     if has:
-        with pytest.raises(InputError, match="--weights"):
+        with pytest.raises(InputError, match="--checkpoint"):
             make_matcher(SfmConfig(matcher="endomatcher"))
     else:
         with pytest.raises(InputError, match="provided by matcher.inference"):

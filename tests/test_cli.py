@@ -75,7 +75,7 @@ def _help_texts(command: str) -> list[str]:
 
     group = typer.main.get_command(app)
     cmd = group.get_command(click.Context(group), command)
-    return [p.help for p in cmd.params if getattr(p, "help", None)]
+    return [p.help for p in cmd.params if getattr(p, "help", None) and not getattr(p, "hidden", False)]
 
 
 def _flat(text: str) -> str:
@@ -104,3 +104,32 @@ def test_version_and_top_level_example():
     assert res.exit_code == 0 and res.output.strip() == f"endomix {__version__}"
     out = CliRunner().invoke(app, ["--help"], terminal_width=200, env={"COLUMNS": "200"}).output
     assert "Example: endomix demo --out demo_out" in _flat(out) and "Stages, in the order data flows" in out
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_option_names_agree_across_commands(command):
+    import click
+
+    group = typer.main.get_command(app)
+    cmd = group.get_command(click.Context(group), command)
+    opts = {name: p for p in cmd.params for name in p.opts}
+    if "--out" in opts:
+        assert "-o" in opts["--out"].opts, command
+    if "--size" in opts:
+        assert opts["--size"].help.startswith(("Long side N", "Resize: long side")), command
+    if "--weights" in opts:
+        assert "LoFTR" in opts["--weights"].help and "EndoMatcher" not in opts["--weights"].help, command
+    if command in ("match", "eval", "build-sfm"):
+        assert "--checkpoint" in opts and "EndoMatcher" in opts["--checkpoint"].help
+
+
+def test_build_sfm_model_file_names():
+    from endomix.cli.build_sfm import model_file
+
+    assert model_file("endomatcher", "best.pt", None) == "best.pt"
+    assert model_file("loftr", None, "loftr.ckpt") == "loftr.ckpt"
+    with pytest.raises(InputError, match="not both"):
+        model_file("endomatcher", "a.pt", "b.pt")
+    with pytest.raises(InputError, match="use it with --matcher endomatcher"):
+        model_file("loftr", "best.pt", None)
+    assert model_file("endomatcher", None, "old.pt") == "old.pt"  # deprecated spelling still works

@@ -253,7 +253,7 @@ def _make_clip(out: Path, frames: list[np.ndarray], mask: np.ndarray) -> Path:
 
 
 def test_build_sfm_with_endomatcher_bootstrap(tmp_path, bladder_frames):
-    """build-sfm --matcher endomatcher --weights CKPT runs end to end; with random weights COLMAP may not
+    """build-sfm --matcher endomatcher --checkpoint CKPT runs end to end; with random weights COLMAP may not
     register: that must come back as a reported failure, not a crash."""
     from endomix.labels.sources import estimate_fov_mask
 
@@ -263,7 +263,7 @@ def test_build_sfm_with_endomatcher_bootstrap(tmp_path, bladder_frames):
     ck = save_random_checkpoint(tmp_path / "rand.pt", img_size=64)
     out = tmp_path / "sfm"
     r = CliRunner().invoke(app, ["build-sfm", str(clip), "--out", str(out), "--matcher", "endomatcher",
-                                 "--weights", str(ck), "--max-gap", "2", "--device", "cpu", "-q"])
+                                 "--checkpoint", str(ck), "--max-gap", "2", "--device", "cpu", "-q"])
     assert "Traceback" not in r.output and "unexpected" not in r.output, r.output
     assert r.exit_code in (0, 2), r.output
     if r.exit_code == 0:

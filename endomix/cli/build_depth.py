@@ -8,23 +8,16 @@ from typing import Annotated
 import typer
 
 from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, finish_build, run, table
-from endomix.errors import InputError
 
 
-def parse_size(text: str | None) -> list[int] | None:
-    """'384' or '384x320' (width x height) to [w, h]."""
-    if text is None:
+def parse_size(text: str | None) -> int | list[int] | None:
+    """'384' (the long side, aspect kept) to 384, '384x320' (exact width x height) to [384, 320]."""
+    from endomix.ingest.clips import parse_size as parse
+
+    spec = parse(text)
+    if spec is None:
         return None
-    parts = text.lower().replace(" ", "").split("x")
-    try:
-        vals = [int(p) for p in parts]
-    except ValueError:
-        raise InputError(f"--size must be N or WxH (e.g. 384 or 384x320), got {text!r}") from None
-    if len(vals) == 1:
-        vals = vals * 2
-    if len(vals) != 2 or min(vals) <= 0:
-        raise InputError(f"--size must be N or WxH with positive numbers, got {text!r}")
-    return vals
+    return spec[1] if spec[0] == "long" else [spec[1], spec[2]]
 
 
 def register(app: typer.Typer) -> None:
@@ -39,7 +32,8 @@ def register(app: typer.Typer) -> None:
             Path | None, typer.Option("--config", "-c", help="TOML recipe with a [build_depth] table.")
         ] = None,
         size: Annotated[
-            str | None, typer.Option("--size", help="Output size N or WxH (default: source).")
+            str | None, typer.Option("--size", help="Resize: long side N (aspect kept) or exact WxH (default: "
+                                     "keep the source size).")
         ] = None,
         intrinsics: Annotated[
             Path | None, typer.Option("--intrinsics", help="K.txt replacing the dataset's intrinsics.")

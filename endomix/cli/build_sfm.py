@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Annotated
 
@@ -13,7 +14,9 @@ _Opt = typer.Option
 Clips = Annotated[list[Path], typer.Argument(help="Clip folders or clips roots (from `endomix clip`).")]
 OutDir = Annotated[Path, _Opt("--out", "-o", help="Dataset folder to write (resumable).")]
 Matcher = Annotated[str | None, _Opt("--matcher", help="loftr (default), sift or endomatcher.")]
-Weights = Annotated[str | None, _Opt("--weights", help="LoFTR / EndoMatcher checkpoint.")]
+Weights = Annotated[str | None, _Opt("--weights", help="LoFTR weights file (matcher weights).")]
+Checkpoint = Annotated[str | None, _Opt("--checkpoint", help="EndoMatcher checkpoint from `endomix train` "
+                                        "(--matcher endomatcher).")]
 MaxGap = Annotated[int | None, _Opt("--max-gap", help="Label pairs up to this many frames apart (20).")]
 Camera = Annotated[str | None, _Opt("--camera", help="SIMPLE_RADIAL (default), PINHOLE, OPENCV, or a K.txt "
                                     "(3x3, at the clip's size) of known intrinsics held fixed.")]
@@ -26,6 +29,21 @@ Device = Annotated[str | None, _Opt("--device", help="auto, cpu or cuda (dense m
 Config = Annotated[Path | None, _Opt("--config", help="TOML recipe with a [build_sfm] table.")]
 
 
+def model_file(matcher: str | None, checkpoint: str | None, weights: str | None) -> str | None:
+    """The one file the matcher loads: --checkpoint for EndoMatcher, --weights for LoFTR."""
+    from endomix.errors import InputError
+
+    if checkpoint is not None and weights is not None:
+        raise InputError("pass --checkpoint (EndoMatcher) or --weights (LoFTR), not both")
+    if checkpoint is not None and matcher != "endomatcher":
+        raise InputError("--checkpoint is an EndoMatcher checkpoint: use it with --matcher endomatcher "
+                         "(LoFTR weights go in --weights)")
+    if weights is not None and matcher == "endomatcher":
+        logging.getLogger("endomix").warning("--weights for an EndoMatcher checkpoint is deprecated; use "
+                                             "--checkpoint")
+    return checkpoint if checkpoint is not None else weights
+
+
 def register(app: typer.Typer) -> None:
     @app.command("build-sfm")
     def build_sfm_cmd(
@@ -33,6 +51,7 @@ def register(app: typer.Typer) -> None:
         out: OutDir,
         matcher: Matcher = None,
         weights: Weights = None,
+        checkpoint: Checkpoint = None,
         max_gap: MaxGap = None,
         camera: Camera = None,
         workers: Workers = 1,
@@ -64,7 +83,8 @@ def register(app: typer.Typer) -> None:
             if config is not None and "build_sfm" in read_toml(config):
                 section = "build_sfm"
             cfg = load_config(SfmConfig, config, {
-                "matcher": matcher, "weights": weights, "max_gap": max_gap, "camera": camera,
+                "matcher": matcher, "weights": model_file(matcher, checkpoint, weights), "max_gap": max_gap,
+                "camera": camera,
                 "domain": domain, "seed": seed, "device": device,
             }, section=section)
             ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]

@@ -23,7 +23,8 @@ def register(app: typer.Typer) -> None:
             "--config", help="TOML recipe with a [build_synthetic] table.")] = None,
         pairs_per_image: Annotated[OptInt, typer.Option(help="Warps drawn per source frame.")] = None,
         seed: Annotated[OptInt, typer.Option(help="Build seed (unit i: SeedSequence([seed, i])).")] = None,
-        size: Annotated[OptInt, typer.Option(help="Side of the square frames, px (default 384).")] = None,
+        size: Annotated[OptInt, typer.Option(help="Long side N of the output frames, px: square crops, so "
+                                             "NxN (default 384).")] = None,
         domain: Annotated[str | None, typer.Option(help="Domain name written into the shards.")] = None,
         corr_per_pair: Annotated[OptInt, typer.Option(help="Correspondences sampled per pair.")] = None,
         corner_perturb: Annotated[OptFloat, typer.Option(help="Corner moves U(-p, p) x size.")] = None,

@@ -13,7 +13,7 @@ from endomix.cli.common import Quiet, Verbose, run, table
 def register(app: typer.Typer) -> None:
     @app.command("demo")
     def demo(
-        out: Annotated[Path, typer.Option("--out", help="Folder for every demo output.")] = Path("demo_out"),
+        out: Annotated[Path, typer.Option("--out", "-o", help="Folder for every demo output.")] = Path("demo_out"),
         quick: Annotated[bool, typer.Option("--quick", help="A smaller clip, for a faster run.")] = False,
         verbose: Verbose = False,
         quiet: Quiet = False,

@@ -28,7 +28,9 @@ def register(app: typer.Typer) -> None:
         sift: Annotated[bool, typer.Option("--sift", help="Add SIFT + FLANN (ratio test 0.8).")] = False,
         loftr: Annotated[bool, typer.Option("--loftr", help="Add LoFTR (kornia).")] = False,
         loftr_weights: Annotated[str | None, typer.Option(
-            "--loftr-weights", help="LoFTR outdoor checkpoint (default: kornia's cache).")] = None,
+            "--weights", help="LoFTR weights file (default: kornia's cache).")] = None,
+        loftr_weights_old: Annotated[str | None, typer.Option(
+            "--loftr-weights", hidden=True, help="Deprecated name of --weights.")] = None,
         loftr_random: Annotated[bool, typer.Option(
             "--loftr-random", help="LoFTR with random weights: plumbing and speed only.")] = False,
         sequence: Annotated[list[Path] | None, typer.Option(
@@ -40,8 +42,8 @@ def register(app: typer.Typer) -> None:
         config: Annotated[Path | None, typer.Option("--config", help="TOML with an [eval] table.")] = None,
         max_gap: Annotated[int | None, typer.Option("--max-gap", help="Sequence pairs up to this gap "
                                                     "(default 20).")] = None,
-        size: Annotated[int | None, typer.Option("--size", help="Input side for every method (default "
-                                                 "384).")] = None,
+        size: Annotated[int | None, typer.Option("--size", help="Long side N of the square input of every "
+                                                 "method, px (default 384).")] = None,
         max_pairs: Annotated[int | None, typer.Option("--max-pairs", help="At most this many pairs per "
                                                       "source (evenly spaced); 0 = all.")] = None,
         mode: Annotated[str | None, typer.Option("--mode", help="dense or coarse-to-fine.")] = None,
@@ -49,7 +51,8 @@ def register(app: typer.Typer) -> None:
         chunk: Annotated[int | None, typer.Option("--chunk", help="EndoMatcher heatmap block.")] = None,
         device: Annotated[str | None, typer.Option("--device", help="auto (default), cpu or cuda.")] = None,
         markdown: Annotated[bool, typer.Option("--markdown", help="Print a markdown table.")] = False,
-        out: Annotated[Path | None, typer.Option("--out", help="Also write the full report as JSON.")] = None,
+        out: Annotated[Path | None, typer.Option("--out", "-o", help="Also write the full report as JSON.")
+                       ] = None,
         json_out: JsonOut = False,
         verbose: Verbose = False,
         quiet: Quiet = False,
@@ -74,7 +77,13 @@ def register(app: typer.Typer) -> None:
             cfg = load_config(EvalConfig, config, overrides, section="eval" if config else None)
             if loftr_random and not loftr:
                 raise InputError("--loftr-random needs --loftr")
-            methods = build_methods(cfg, checkpoint or [], random_preset or [], sift, loftr, loftr_weights,
+            weights = loftr_weights
+            if loftr_weights_old is not None:
+                import logging
+
+                logging.getLogger("endomix").warning("--loftr-weights is deprecated; use --weights")
+                weights = weights or loftr_weights_old
+            methods = build_methods(cfg, checkpoint or [], random_preset or [], sift, loftr, weights,
                                     loftr_random)
             rep = evaluate(methods, cfg, sequence or [], data or [], motion or [])
             full = {"rows": rep.rows, "columns": rep.columns, "details": rep.details, "data": rep.data,

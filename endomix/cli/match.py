@@ -24,8 +24,8 @@ def register(app: typer.Typer) -> None:
         random_weights: Annotated[bool, typer.Option("--random-weights", help="Random weights instead of a "
                                                      "checkpoint: plumbing and speed tests only.")] = False,
         config: Annotated[Path | None, typer.Option("--config", help="TOML with a [match] table.")] = None,
-        size: Annotated[int | None, typer.Option("--size", help="Model input side, px (default: the "
-                                                 "model's).")] = None,
+        size: Annotated[int | None, typer.Option("--size", help="Long side N of the square model "
+                                                 "input, px (default: the model's).")] = None,
         keypoints: Annotated[str | None, typer.Option("--keypoints", help="sift (default) or grid.")] = None,
         grid_stride: Annotated[int | None, typer.Option("--grid-stride", help="Grid spacing, px.")] = None,
         max_keypoints: Annotated[int | None, typer.Option("--max-keypoints", help="Default 10000.")] = None,
@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
         mask0: Annotated[Path | None, typer.Option("--mask0", help="FOV mask PNG of the source.")] = None,
         mask1: Annotated[Path | None, typer.Option("--mask1", help="FOV mask PNG of the target.")] = None,
         device: Annotated[str | None, typer.Option("--device", help="auto (default), cpu or cuda.")] = None,
-        out: Annotated[Path | None, typer.Option("--out", help="Matches: a .npz or .h5 file for a pair; a "
+        out: Annotated[Path | None, typer.Option("--out", "-o", help="Matches: a .npz or .h5 file for a pair; a "
                                                  "folder for a sequence.")] = None,
         out_format: Annotated[str, typer.Option("--format", help="Sequence files: npz or h5.")] = "npz",
         png: Annotated[Path | None, typer.Option("--png", help="Visualisation: a .png for a pair; a folder "

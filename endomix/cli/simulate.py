@@ -23,7 +23,8 @@ def register(app: typer.Typer) -> None:
         ] = None,
         frames: Annotated[int | None, typer.Option(help="Number of frames [150].")] = None,
         fps: Annotated[float | None, typer.Option(help="Frame rate [30].")] = None,
-        size: Annotated[int | None, typer.Option(help="Image width = height in pixels [384].")] = None,
+        size: Annotated[int | None, typer.Option(help="Long side N of the square frames, px: NxN (default "
+                                                 "384).")] = None,
         seed: Annotated[int | None, typer.Option(help="Seed of everything random [0].")] = None,
         scene: Annotated[str | None, typer.Option(help="colon | bronchus [colon].")] = None,
         fov_deg: Annotated[

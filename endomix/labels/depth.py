@@ -31,6 +31,7 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.geometry import backproject, project, relative_pose, scale_intrinsics, scale_points, transform
+from endomix.ingest.clips import output_size
 from endomix.shards.format import ClipRecord
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,8 @@ class DepthLabelConfig:
         rel_threshold: occlusion check, relative depth disagreement allowed.
         neighbour_threshold: relative spread allowed among the 4 target pixels interpolated.
         frames_per_clip: frames per chunk (a long sequence becomes several clips).
-        size: output (width, height); None keeps the source size.
+        size: output size, as ``--size`` everywhere: an int is the long side (aspect kept), a
+            (width, height) pair is exact; None keeps the source size.
         seed, units_per_shard, encoding, jpeg_quality, executor, workers: build settings.
     """
 
@@ -70,7 +72,7 @@ class DepthLabelConfig:
     rel_threshold: float = 0.02
     neighbour_threshold: float = 0.1
     frames_per_clip: int = 150
-    size: tuple[int, int] | None = None
+    size: int | tuple[int, int] | None = None
     seed: int = 0
     units_per_shard: int = 4
     encoding: Literal["png", "jpeg", "raw"] = "png"
@@ -93,7 +95,9 @@ class DepthLabelConfig:
             raise InputError(f"oversample must be >= 1, got {self.oversample}")
         if not 0 < self.rel_threshold < 1 or not 0 < self.neighbour_threshold:
             raise InputError("rel_threshold must be in (0, 1) and neighbour_threshold > 0")
-        if self.size is not None and min(self.size) < 8:
+        if isinstance(self.size, int) and self.size < 8:
+            raise InputError(f"--size (the long side) must be at least 8, got {self.size}")
+        if isinstance(self.size, tuple) and min(self.size) < 8:
             raise InputError(f"--size must be at least 8x8, got {self.size[0]}x{self.size[1]}")
         if self.depth_scale is not None and not self.depth_scale > 0:
             raise InputError(f"depth_scale must be > 0, got {self.depth_scale}")
@@ -298,7 +302,8 @@ def produce_depth_clip(
         raise InputError(f"{unit['path']}: now has {seq.n_frames} frames, fewer than when the build started")
     n = b - a
     w0, h0 = seq.size
-    w1, h1 = cfg.size if cfg.size is not None else (w0, h0)
+    spec = f"{cfg.size[0]}x{cfg.size[1]}" if isinstance(cfg.size, tuple) else cfg.size
+    w1, h1 = output_size((w0, h0), spec)
     sx, sy = w1 / w0, h1 / h0
     K = seq.K
     T = seq.cam_from_world[a:b]

@@ -145,7 +145,7 @@ def _endomatcher(cfg: SfmConfig) -> DenseMatcher:
         raise InputError("the endomatcher matcher needs a trained checkpoint and is provided by "
                          "matcher.inference, which this install lacks; use --matcher loftr or sift") from None
     if not cfg.weights:
-        raise InputError("--matcher endomatcher needs --weights PATH (a checkpoint from `endomix train`)")
+        raise InputError("--matcher endomatcher needs --checkpoint PATH (a checkpoint from `endomix train`)")
     return cls(cfg.weights, device=cfg.device)
 
 
