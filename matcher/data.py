@@ -283,7 +283,10 @@ def split_by_source(
 
     In each domain, the sources are ordered by a seeded hash and the first ``round(f * n)`` (at
     least one when the domain has two or more sources) go to validation. A domain with a single
-    source gets no validation pairs (splitting it would leak). Returns (train, val, summary).
+    source is split in time instead when it has at least three clips: its last ``round(f * n)``
+    clips (at least one) validate, and the clip just before them is left out of both, so no two
+    neighbouring clips straddle the split. With fewer clips it gets no validation pairs, and
+    ``summary["no_val_reason"]`` says why. Returns (train, val, summary).
     """
     n_pairs = len(shards)
     if val_fraction <= 0 or n_pairs == 0:
@@ -293,22 +296,37 @@ def split_by_source(
     for ref, src in zip(shards.clips, sources, strict=False):
         by_domain.setdefault(ref.domain, set()).add(src)
     val_keys: set[tuple[str, str]] = set()
-    summary: dict[str, Any] = {"val_sources": {}, "no_val": []}
+    summary: dict[str, Any] = {"val_sources": {}, "no_val": [], "no_val_reason": {}, "temporal": {}}
+    clip_is_val = np.zeros(len(shards.clips), bool)
+    clip_left_out = np.zeros(len(shards.clips), bool)
     for dom, srcs in sorted(by_domain.items()):
         if len(srcs) < 2:
-            summary["no_val"].append(dom)
-            log.warning("domain %s has a single source sequence: no validation pairs for it", dom)
+            clips = [ci for ci, ref in enumerate(shards.clips) if ref.domain == dom]  # build (time) order
+            if len(clips) < 3:
+                why = (f"domain {dom} has one source sequence in {len(clips)} clip(s): too few to split without "
+                       "a leak; pass --val DATASET to validate on other data")
+                summary["no_val"].append(dom)
+                summary["no_val_reason"][dom] = why
+                log.warning("no validation pairs: %s", why)
+                continue
+            n_val = min(len(clips) - 2, max(1, int(round(val_fraction * len(clips)))))
+            clip_is_val[clips[-n_val:]] = True
+            clip_left_out[clips[-n_val - 1]] = True
+            summary["temporal"][dom] = {"val_clips": n_val, "left_out_clips": 1, "clips": len(clips)}
+            log.info("domain %s has one source sequence: validating on its last %d of %d clips, the clip "
+                     "before them left out (a split in time)", dom, n_val, len(clips))
             continue
         n_val = min(len(srcs) - 1, max(1, int(round(val_fraction * len(srcs)))))
         ordered = sorted(srcs, key=lambda s: (_stable_unit(f"{dom}|{s}", seed), s))
         chosen = ordered[:n_val]
         summary["val_sources"][dom] = chosen
         val_keys.update((dom, s) for s in chosen)
-    clip_is_val = np.array(
+    clip_is_val |= np.array(
         [(ref.domain, src) in val_keys for ref, src in zip(shards.clips, sources, strict=False)], bool
     )
     pair_val = clip_is_val[shards.pair_clip]
-    return np.flatnonzero(~pair_val), np.flatnonzero(pair_val), summary
+    pair_out = clip_left_out[shards.pair_clip]
+    return np.flatnonzero(~pair_val & ~pair_out), np.flatnonzero(pair_val), summary
 
 
 class PairDataset(Dataset):

@@ -707,6 +707,7 @@ class TrainResult:
     best_by_stage: dict[str, float]
     checkpoints: dict[str, str]
     stopped_early: bool
+    validation: dict[str, dict[str, Any]] = field(default_factory=dict)  # per stage: how it was split
 
 
 class Trainer:
@@ -736,6 +737,7 @@ class Trainer:
         self.writer = None
         self.stopped = False
         self.best_by_stage: dict[str, float] = {}
+        self.validation: dict[str, dict[str, Any]] = {}
         self._check_out()
 
     # ---- set-up ----
@@ -829,6 +831,7 @@ class Trainer:
             best_by_stage=dict(self.best_by_stage),
             checkpoints=ck,
             stopped_early=self.stopped,
+            validation=dict(self.validation),
         )
 
     def run_stage(self, si: int) -> None:
@@ -840,6 +843,7 @@ class Trainer:
         if data is None:
             self.progress = Progress(stage=si + 1, global_step=self.progress.global_step)
             return
+        self.validation[stage.name] = {**data.split, "val_pairs": len(data.val) if data.val is not None else 0}
         set_backbone_frozen(self.model, stage.freeze_backbone)
         sc = _StageRun(stage, data, self.model, self.dist, self.cfg.loss, self.opts.bf16)
         rs = self.resume_state
@@ -901,6 +905,11 @@ class Trainer:
             self._log_step(res, data.domain_names, p.global_step)
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{res.loss:.3f}", lr=f"{res.lr:.2e}")
+            if getattr(bar, "disable", True) and p.global_step % self.cfg.log_every == 0:
+                # No progress bar (no TTY: nohup, SLURM): a line every log_every steps instead.
+                log.info("%s epoch %d/%d step %d/%d (global %d): loss %.4f, lr %.2e, %.2f s/step", stage.name,
+                         p.epoch + 1, stage.epochs, p.batch, len(data.sampler), p.global_step, res.loss, res.lr,
+                         (time.time() - t0) / max(1, len(losses)))
             if self.opts.max_steps and p.global_step >= self.opts.max_steps:
                 break
             if self.cfg.checkpoint_every and p.global_step % self.cfg.checkpoint_every == 0:

@@ -55,14 +55,25 @@ SIFT = SfmConfig(matcher="sift", max_gap=10, seed=0)
 # ---------------------------------------------------------------- real frames
 
 
-def test_bladder_sift_registers_and_labels_pass_ransac(tmp_path, bladder_frames):
+def test_bladder_sift_registers_and_labels_pass_ransac(tmp_path, bladder_frames, caplog):
+    import logging
+
     from endomix.labels.sfm.build import reconstruct_clip
 
     frames, mask = _bladder(bladder_frames)
     clip = make_clip(tmp_path / "bladder_c0000", frames, mask, "bladder_c0000")
-    res = reconstruct_clip(clip, SIFT, seed=0, export_dir=tmp_path / "colmap")
+    logger = logging.getLogger("endomix")  # the CLI tests switch its propagation off: listen on it directly
+    logger.addHandler(caplog.handler)
+    try:
+        with caplog.at_level(logging.INFO, logger="endomix"):
+            res = reconstruct_clip(clip, SIFT, seed=0, export_dir=tmp_path / "colmap")
+    finally:
+        logger.removeHandler(caplog.handler)
     q = res.record.quality
     assert q["registered_frames"] >= 8, q
+    # Mapping progress is reported as frames register (the last line: all of them, when all register).
+    progress = [r.getMessage() for r in caplog.records if r.getMessage().startswith("SfM mapping:")]
+    assert progress and progress[-1].endswith(f"of {len(frames)} frames registered"), progress
     assert q["points3D"] >= 200 and q["mean_reprojection_error"] < 1.5, q
     assert len(res.labels.pairs) >= 20 and q["corr_per_pair_min"] >= SIFT.min_corr_per_pair
     assert (tmp_path / "colmap" / "points3D.bin").is_file()

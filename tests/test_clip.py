@@ -505,6 +505,11 @@ def test_consumers_refuse_an_interrupted_clip_run(tmp_path, caplog):
     import shutil
 
     shutil.rmtree(out / "vid_c0002")
-    with caplog.at_level(logging.WARNING, logger="endomix"):
-        assert len(find_clips(out)) == 3
+    logger = logging.getLogger("endomix")  # the CLI tests switch its propagation off: listen on it directly
+    logger.addHandler(caplog.handler)
+    try:
+        with caplog.at_level(logging.WARNING, logger="endomix"):
+            assert len(find_clips(out)) == 3
+    finally:
+        logger.removeHandler(caplog.handler)
     assert "1 clip(s) listed in clips.json are missing, used the other 3: vid_c0002" in caplog.text

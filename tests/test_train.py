@@ -300,10 +300,15 @@ def test_cli_train_prints_parameters_table_and_checkpoints(tmp_path, two_domains
         "cpu",
         "-q",
     ]
-    r = runner.invoke(app, args + ["--max-steps", "2"])
+    r = runner.invoke(app, args[:-1] + ["--max-steps", "2"])  # not -q: the log lines are shown
     assert r.exit_code == 0, r.output
     assert "parameters" in r.output and "pck@10" in r.output and "last:" in r.output
     assert "continue with --resume" in r.output
+    row = next(ln for ln in r.stdout.splitlines() if ln.startswith("first "))
+    assert " 1.00e-03 " in row and row.split()[5:8] == ["-", "-", "-"]  # lr readable, no 'nan'
+    assert "stage first: no validation pairs, so PCK is '-' (val_fraction is 0 in the recipe)" in r.stdout
+    # No TTY here, so no progress bar: a log line every log_every (1) steps instead.
+    assert "first epoch 1/2 step 1/2 (global 1): loss " in r.output and "first epoch 1/2 step 2/2" in r.output
     again = runner.invoke(app, args)
     assert again.exit_code == 2 and "pass --resume" in again.output
     done = runner.invoke(app, args + ["--resume"])

@@ -215,3 +215,15 @@ def test_balanced_sampler_domains_and_ranks():
     assert list(s) == e1[150:] and len(s) == 50
     val = ShardedSequentialSampler(7, 2, rank=1, world_size=2)
     assert list(val) == [[1, 3], [5]]
+
+
+def test_a_single_source_domain_is_split_in_time(tmp_path):
+    units = [{"id": f"c{i}", "domain": "C", "source": "one_video", "n": 3} for i in range(6)] + [
+        {"id": f"d{i}", "domain": "D", "source": "tiny", "n": 3} for i in range(2)]
+    shards = ShardDataset(_few(tmp_path, units))
+    train, val, summary = split_by_source(shards, 0.25, seed=0)
+    clip_of = [shards.clips[shards.pair_clip[i]].name for i in range(len(shards))]
+    assert sorted({clip_of[i] for i in val}) == ["c4", "c5"]  # the last round(0.25 * 6) = 2 clips
+    assert sorted({clip_of[i] for i in train}) == ["c0", "c1", "c2", "d0", "d1"]  # c3 is the gap: in neither
+    assert summary["temporal"]["C"] == {"val_clips": 2, "left_out_clips": 1, "clips": 6}
+    assert summary["no_val"] == ["D"] and "one source sequence in 2 clip(s)" in summary["no_val_reason"]["D"]

@@ -10,6 +10,29 @@ import typer
 from endomix.cli.common import JsonOut, Quiet, Verbose, check_out_folder, emit_json, run, table
 
 
+def _readable(row: dict) -> dict:
+    """An epoch row for the table: lr in scientific notation (3e-4 is not 0.000), '-' for no PCK."""
+    out = dict(row)
+    out["lr"] = f"{row['lr']:.2e}"
+    for k in ("pck@5", "pck@10", "pck@20"):
+        v = row.get(k)
+        if isinstance(v, float) and v != v:
+            out[k] = "-"
+    return out
+
+
+def _no_validation_notes(validation: dict, epochs: list[dict]) -> list[str]:
+    """Why a stage's PCK columns are '-': one line per stage that had no validation pairs."""
+    lines = []
+    for stage, split in validation.items():
+        if split.get("val_pairs", 1) > 0 or not any(r["stage"] == stage for r in epochs):
+            continue
+        reasons = list(split.get("no_val_reason", {}).values())
+        why = "; ".join(reasons) if reasons else "val_fraction is 0 in the recipe"
+        lines.append(f"stage {stage}: no validation pairs, so PCK is '-' ({why})")
+    return lines
+
+
 def register(app: typer.Typer) -> None:
     @app.command("train")
     def train_cmd(
@@ -108,12 +131,14 @@ def register(app: typer.Typer) -> None:
                 return
             typer.echo(
                 table(
-                    result.epochs,
+                    [_readable(r) for r in result.epochs],
                     ["stage", "epoch", "steps", "loss", "lr", "pck@5", "pck@10", "pck@20", "seconds"],
                 )
                 if result.epochs
                 else "(no epoch ran)"
             )
+            for line in _no_validation_notes(result.validation, result.epochs):
+                typer.echo(line)
             for name, path in result.checkpoints.items():
                 typer.echo(f"{name}: {path}")
             if result.stopped_early:

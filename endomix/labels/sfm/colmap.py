@@ -112,6 +112,20 @@ def _camera(spec: CameraSpec, width: int, height: int, focal_factor: float):
     return pycolmap.Camera.create_from_model_name(1, spec.model, f, width, height)
 
 
+def _mapping_progress(n_images: int):
+    """A callback for COLMAP's mapper: logs the registered frames so far (2 at the initial pair, then +1)."""
+    state = {"registered": 2}
+    step = max(1, n_images // 10)
+
+    def on_next_image() -> None:
+        state["registered"] += 1
+        n = state["registered"]
+        if n % step == 0 or n >= n_images:
+            log.info("SfM mapping: %d of %d frames registered", min(n, n_images), n_images)
+
+    return on_next_image
+
+
 def mapper_options(cfg: SfmConfig, seed: int, fixed_intrinsics: bool):
     """IncrementalPipelineOptions relaxed for forward-moving endoscopy, single-threaded and seeded."""
     import pycolmap
@@ -244,7 +258,8 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
                     db.update_camera(c)
             out_dir = Path(tmp) / f"sparse{attempt}"
             out_dir.mkdir()
-            recs = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir), opts)
+            recs = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir), opts,
+                                                next_image_callback=_mapping_progress(n_images))
             attempts += 1
             if recs:
                 # Largest model; ties go to the first index, so the choice is deterministic.
