@@ -75,6 +75,7 @@ def test_resized_build_is_exact_and_verifies(tmp_path):
     for i in range(0, len(ds), 5):
         p = ds[i]
         assert p.label_type == "depth" and p.image_s.shape == (24, 32, 3)
+        assert p.camera_model == "PINHOLE" and p.dist_s.shape == (0,)  # undistorted: K is the camera
         ids = {"gen_c0000": 0, "gen_c0001": 5}[p.clip_id]
         s, t = p.frames[0] + ids, p.frames[1] + ids
         assert 1 <= t - s <= 3

@@ -303,3 +303,34 @@ def test_disk_full_is_one_line_leaves_no_tmp_and_resumes_byte_identical(tmp_path
     monkeypatch.undo()
     # 3) Room again: the same command resumes and writes the bytes of an uninterrupted build.
     assert [s["sha256"] for s in _build(out)["shards"]] == good
+
+
+def test_camera_model_and_distortion_next_to_K_and_version_1_still_reads(tmp_path):
+    rec = produce({"id": "cam"}, np.random.default_rng(0), {"domain": "d"})[0]
+    rec.camera_model, rec.distortion = "OPENCV", np.array([-0.31, 0.12, 1e-3, -2e-3])
+    with ShardWriter(tmp_path / "s.h5") as w:
+        w.add_clip(rec)
+    with h5py.File(tmp_path / "s.h5") as f:  # what a plain-h5py user sees
+        g = f["clips"]["cam"]
+        assert f.attrs["schema_version"] == 2 and g.attrs["camera_model"] == "OPENCV"
+        assert g["distortion"].shape == (3, 4) and g["distortion"].dtype == np.float64
+        np.testing.assert_array_equal(g["distortion"][2], [-0.31, 0.12, 1e-3, -2e-3])
+        assert json.loads(g.attrs["provenance"]) == {"u": "cam"}  # JSON-string attributes decode
+    # Through a dataset: PairSample carries them; a version 1 shard (no camera datasets) reads as before.
+    spec = BuildSpec("test", {"domain": "dom"}, 0, units_per_shard=3)
+    build_dataset(tmp_path / "d", UNITS[:3], produce, {"domain": "dom"}, spec)
+    shard = tmp_path / "d" / "shard-00000.h5"
+    with h5py.File(shard, "r+") as f:
+        f.attrs["schema_version"] = 1
+    _reseal(tmp_path / "d", shard)
+    p = ShardDataset(tmp_path / "d")[0]
+    assert p.camera_model == "" and p.dist_s is None and p.K_s is not None
+    assert verify_dataset(tmp_path / "d", decode=True) == []
+    with h5py.File(shard, "r+") as f:
+        f.attrs["schema_version"] = 3
+    _reseal(tmp_path / "d", shard)
+    with pytest.raises(InputError, match="shard schema version 3; this EndoMix reads versions 1, 2"):
+        ShardDataset(tmp_path / "d")
+    with pytest.raises(InputError, match="distortion needs its camera_model"):
+        ClipRecord("x", "d", "sfm", rec.frames, rec.fov_masks, rec.pairs, rec.correspondences,
+                   distortion=np.zeros(1)).validate()

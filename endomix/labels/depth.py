@@ -370,6 +370,8 @@ def produce_depth_clip(
             pairs=np.array(pairs, np.int32).reshape(-1, 2),
             correspondences=corrs,
             K=np.repeat(K_out[None], n, axis=0),
+            camera_model="PINHOLE",  # readers give undistorted frames: K is the whole camera
+            distortion=np.zeros(0),
             cam_from_world=T,
             frame_ids=np.array(source_idx, np.int64),
             source=unit["path"],

@@ -15,7 +15,8 @@ import numpy as np
 from endomix.errors import InputError
 
 SCHEMA = "endomix.shard"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: per-clip camera_model attribute and distortion dataset next to K
+READABLE_VERSIONS = (1, 2)  # version 1 shards read the same, without camera_model/distortion
 MANIFEST_SCHEMA = "endomix.dataset"
 MANIFEST_NAME = "manifest.json"
 LABEL_TYPES = ("sfm", "synthetic", "depth")
@@ -29,6 +30,9 @@ class ClipRecord:
     ``frames`` are RGB uint8 (H,W,3), all of one size. ``pairs`` index into ``frames``;
     ``correspondences[p]`` is an (M_p, 4) array for pair p. ``K`` may be (3,3) for all frames or
     (N,3,3); ``cam_from_world`` is (N,4,4); ``homographies`` (P,3,3) map source to target pixels.
+    ``camera_model`` is the COLMAP camera model name of K (``PINHOLE``, ``SIMPLE_RADIAL``, ``OPENCV``
+    ...) and ``distortion`` its extra parameters in COLMAP's order (``(k,)`` for all frames or
+    ``(N,k)``; empty for ``PINHOLE``), where known.
     """
 
     clip_id: str
@@ -45,6 +49,8 @@ class ClipRecord:
     source: str = ""
     provenance: dict[str, Any] = field(default_factory=dict)
     quality: dict[str, Any] = field(default_factory=dict)
+    camera_model: str = ""
+    distortion: np.ndarray | None = None
 
     def validate(self) -> None:
         """Check shapes and types before anything is written."""
@@ -68,6 +74,12 @@ class ClipRecord:
         for c in self.correspondences:
             if c.ndim != 2 or c.shape[1] != 4 or not np.all(np.isfinite(c)):
                 raise InputError(f"clip {self.clip_id}: correspondences must be finite (M,4) arrays")
+        if self.distortion is not None:
+            d = np.asarray(self.distortion)
+            if not (d.ndim == 1 or (d.ndim == 2 and len(d) == n)) or not np.all(np.isfinite(d)):
+                raise InputError(f"clip {self.clip_id}: distortion must be finite (k,) or (N,k)")
+            if not self.camera_model:
+                raise InputError(f"clip {self.clip_id}: distortion needs its camera_model")
 
 
 @dataclass
@@ -88,3 +100,6 @@ class PairSample:
     pose_s: np.ndarray | None = None
     pose_t: np.ndarray | None = None
     homography: np.ndarray | None = None
+    camera_model: str = ""  # COLMAP model name of K_s/K_t, "" when not stored (version 1 shards)
+    dist_s: np.ndarray | None = None  # that model's distortion parameters (COLMAP order)
+    dist_t: np.ndarray | None = None

@@ -20,7 +20,14 @@ import h5py
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.shards.format import MANIFEST_NAME, MANIFEST_SCHEMA, SCHEMA, SCHEMA_VERSION, PairSample
+from endomix.shards.format import (
+    MANIFEST_NAME,
+    MANIFEST_SCHEMA,
+    READABLE_VERSIONS,
+    SCHEMA,
+    SCHEMA_VERSION,
+    PairSample,
+)
 
 
 def decode_frame(buf: np.ndarray) -> np.ndarray:
@@ -101,6 +108,11 @@ def open_shard(path: str | Path) -> h5py.File:
     if f.attrs.get("schema") != SCHEMA or not f.attrs.get("complete", False):
         f.close()
         raise InputError(f"{path} is not a complete EndoMix shard; re-run the build to redo it")
+    if int(f.attrs.get("schema_version", 0)) not in READABLE_VERSIONS:
+        version = f.attrs.get("schema_version")
+        f.close()
+        raise InputError(f"{path} has shard schema version {version}; this EndoMix reads versions "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}: upgrade endomix or rebuild the dataset")
     return f
 
 
@@ -125,6 +137,8 @@ class _OpenClip:
         self.K = g["K"][()] if "K" in g else None
         self.T = g["cam_from_world"][()] if "cam_from_world" in g else None
         self.H = g["homographies"][()] if "homographies" in g else None
+        self.dist = g["distortion"][()] if "distortion" in g else None  # schema version >= 2
+        self.camera_model = str(g.attrs.get("camera_model", ""))
 
     def mask(self, i: int) -> np.ndarray:
         return self.masks[i].astype(bool)
@@ -237,6 +251,9 @@ class ShardDataset:
             pose_s=None if oc.T is None else oc.T[s],
             pose_t=None if oc.T is None else oc.T[t],
             homography=None if oc.H is None else oc.H[p],
+            camera_model=oc.camera_model,
+            dist_s=None if oc.dist is None else oc.dist[s],
+            dist_t=None if oc.dist is None else oc.dist[t],
         )
 
     def __getitem__(self, index: int) -> PairSample:

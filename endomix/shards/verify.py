@@ -81,6 +81,8 @@ def _decode_clip(g, where: str) -> list[str]:
     if len(g["frame_ids"]) != n:
         out.append(f"{where}: {len(g['frame_ids'])} frame_ids for {n} frames")
     shapes = {"K": (n, 3, 3), "cam_from_world": (n, 4, 4), "homographies": (len(g["pairs"]), 3, 3)}
+    if "distortion" in g:
+        shapes["distortion"] = (n, g["distortion"].shape[-1])
     for name, shape in shapes.items():
         if name not in g:
             continue

@@ -185,6 +185,12 @@ class ShardWriter:
             K = np.asarray(rec.K, dtype=np.float64)
             K = np.broadcast_to(K, (n, 3, 3)) if K.shape == (3, 3) else K
             g.create_dataset("K", data=np.ascontiguousarray(K), **_DS_KW)
+        if rec.distortion is not None:
+            d = np.asarray(rec.distortion, dtype=np.float64)
+            d = np.broadcast_to(d, (n, d.shape[-1])) if d.ndim == 1 else d
+            g.create_dataset("distortion", data=np.ascontiguousarray(d), **_DS_KW)
+        if rec.camera_model:
+            g.attrs["camera_model"] = rec.camera_model
         if rec.cam_from_world is not None:
             g.create_dataset("cam_from_world", data=np.asarray(rec.cam_from_world, dtype=np.float64), **_DS_KW)
         if rec.homographies is not None:
