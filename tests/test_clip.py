@@ -513,3 +513,13 @@ def test_consumers_refuse_an_interrupted_clip_run(tmp_path, caplog):
     finally:
         logger.removeHandler(caplog.handler)
     assert "1 clip(s) listed in clips.json are missing, used the other 3: vid_c0002" in caplog.text
+
+
+def test_a_second_clip_run_into_the_same_folder_is_refused(tmp_path):
+    from endomix.locking import output_lock
+
+    path = small_video(tmp_path / "vid.avi", n=20)
+    with output_lock(tmp_path / "out"):
+        with pytest.raises(InputError, match="being written by another endomix process"):
+            make_clips([path], tmp_path / "out", ClipConfig(seconds=1, fps=10))
+    assert make_clips([path], tmp_path / "out", ClipConfig(seconds=1, fps=10)).clips == ["vid_c0000", "vid_c0001"]

@@ -37,6 +37,7 @@ from endomix.ingest.decode import (
     open_video,
 )
 from endomix.ingest.fov import FovParams, FovResult, detect_fov
+from endomix.locking import output_lock
 from endomix.progress import progress
 
 log = logging.getLogger(__name__)
@@ -668,7 +669,11 @@ def make_clips(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    with output_lock(out):  # a second `clip` into the same folder is refused, not interleaved
+        return _make_clips(inputs, out, cfg, command)
+
+
+def _make_clips(inputs: list[str | Path], out: Path, cfg: ClipConfig, command: str | None) -> ClipReport:
     report = ClipReport(out_dir=out)
     previous = _read_index(out / "clips.json") or {}
     prev_inputs = {r.get("input"): r for r in previous.get("inputs", []) if isinstance(r, dict)}
