@@ -197,6 +197,15 @@ def test_readers_refuse_a_shard_that_differs_from_its_manifest(tmp_path):
         dataset_stats([tmp_path / "d"])
     res = CliRunner().invoke(app, ["stats", str(tmp_path / "d")])
     assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+    from pathlib import Path
+
+    recipe = Path(__file__).resolve().parents[1] / "pipelines" / "train_demo.toml"
+    for args in (["train", "--config", str(recipe), "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run"),
+                  "-q"],
+                 ["eval", "--random-preset", "tiny", "--data", str(tmp_path / "d"), "--size", "64", "-q"]):
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 2 and "differs from the SHA-256" in res.output, (args[0], res.output)
+        assert res.output.strip().splitlines()[-1].startswith("error: ") and "Traceback" not in res.output
     (tmp_path / "d" / "shard-00002.h5").unlink()
     with pytest.raises(InputError, match="listed in the manifest but missing"):
         ShardDataset(tmp_path / "d")
