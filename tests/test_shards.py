@@ -286,6 +286,7 @@ def test_disk_full_is_one_line_leaves_no_tmp_and_resumes_byte_identical(tmp_path
     # 1) Too little room for the next clip: refused before HDF5 writes anything (run() = the CLI boundary).
     real_usage = W.shutil.disk_usage
     monkeypatch.setattr(W.shutil, "disk_usage", lambda p: real_usage(p)._replace(free=50_000))
+    capsys.readouterr()  # what the reference build logged (through handlers earlier CLI tests left) is not ours
     with pytest.raises(typer.Exit) as ex:
         run(lambda: _build(out))
     err = capsys.readouterr().err.strip().splitlines()
