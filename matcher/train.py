@@ -53,6 +53,7 @@ from matcher.checkpoint import (  # noqa: F401 - load_model_from_checkpoint is r
     init_from_checkpoint,
     load_checkpoint,
     load_model_from_checkpoint,
+    load_weights,
     resolve_resume,
     rng_state,
     save_checkpoint,
@@ -708,6 +709,7 @@ class TrainResult:
     best_by_stage: dict[str, float]
     checkpoints: dict[str, str]
     stopped_early: bool
+    validation: dict[str, dict[str, Any]] = field(default_factory=dict)  # per stage: how it was split
 
 
 class Trainer:
@@ -743,6 +745,7 @@ class Trainer:
         self.writer = None
         self.stopped = False
         self.best_by_stage: dict[str, float] = {}
+        self.validation: dict[str, dict[str, Any]] = {}
         self._check_out()
 
     # ---- set-up ----
@@ -757,7 +760,7 @@ class Trainer:
                     f"--resume: the recipe differs from the one {self.out} was trained with "
                     f"(keys {diff}); resume with the same recipe and --seed, or start a new --out"
                 )
-            self.model.load_state_dict(state["model"])
+            load_weights(self.model, state["model"], resolve_resume(self.out))
             self.progress = Progress(**state["progress"])
             self.resume_state = state
             log.info(
@@ -836,6 +839,7 @@ class Trainer:
             best_by_stage=dict(self.best_by_stage),
             checkpoints=ck,
             stopped_early=self.stopped,
+            validation=dict(self.validation),
         )
 
     def run_stage(self, si: int) -> None:
@@ -847,6 +851,7 @@ class Trainer:
         if data is None:
             self.progress = Progress(stage=si + 1, global_step=self.progress.global_step)
             return
+        self.validation[stage.name] = {**data.split, "val_pairs": len(data.val) if data.val is not None else 0}
         set_backbone_frozen(self.model, stage.freeze_backbone)
         sc = _StageRun(stage, data, self.model, self.dist, self.cfg.loss, self.opts.bf16)
         rs = self.resume_state
@@ -908,6 +913,11 @@ class Trainer:
             self._log_step(res, data.domain_names, p.global_step)
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{res.loss:.3f}", lr=f"{res.lr:.2e}")
+            if getattr(bar, "disable", True) and p.global_step % self.cfg.log_every == 0:
+                # No progress bar (no TTY: nohup, SLURM): a line every log_every steps instead.
+                log.info("%s epoch %d/%d step %d/%d (global %d): loss %.4f, lr %.2e, %.2f s/step", stage.name,
+                         p.epoch + 1, stage.epochs, p.batch, len(data.sampler), p.global_step, res.loss, res.lr,
+                         (time.time() - t0) / max(1, len(losses)))
             if self.opts.max_steps and p.global_step >= self.opts.max_steps:
                 break
             if self.cfg.checkpoint_every and p.global_step % self.cfg.checkpoint_every == 0:

@@ -75,6 +75,7 @@ def test_resized_build_is_exact_and_verifies(tmp_path):
     for i in range(0, len(ds), 5):
         p = ds[i]
         assert p.label_type == "depth" and p.image_s.shape == (24, 32, 3)
+        assert p.camera_model == "PINHOLE" and p.dist_s.shape == (0,)  # undistorted: K is the camera
         ids = {"gen_c0000": 0, "gen_c0001": 5}[p.clip_id]
         s, t = p.frames[0] + ids, p.frames[1] + ids
         assert 1 <= t - s <= 3
@@ -224,3 +225,53 @@ def test_pose_file_problems_are_input_errors(tmp_path):
         get_reader("c3vd")(src)
     with pytest.raises(InputError, match="missing SimCol3D frames"):
         get_reader("simcol3d")(tmp_path)
+
+
+def test_one_bad_sequence_does_not_stop_the_others_and_workers_do_not_change_the_build(tmp_path):
+    runner = CliRunner()
+    good = write_c3vd(tmp_path / "good", n=4)
+    bad = write_c3vd(tmp_path / "bad", n=3)
+    (bad / "cam.txt").unlink()
+    out = tmp_path / "ds"
+    args = ["build-depth", str(bad), str(good), "--format", "c3vd", "--out", str(out), "--max-gap", "2",
+            "--points-per-pair", "20", "-q"]
+    r = runner.invoke(app, [*args, "--workers", "1"])
+    assert r.exit_code == 2, r.output
+    assert f"failed input {bad}:" in r.output and "cam.txt" in r.output
+    assert r.output.strip().splitlines()[-1].startswith("error: 1 input(s) failed (listed above)")
+    first = json.loads((out / "manifest.json").read_text())
+    assert first["totals"]["pairs"] > 0 and first["input_failures"][0]["input"] == str(bad)
+    # A resume with another worker count is the same build (execution options are not its identity).
+    r = runner.invoke(app, [*args, "--workers", "2"])
+    assert r.exit_code == 2 and "different inputs or settings" not in r.output, r.output
+    again = json.loads((out / "manifest.json").read_text())
+    assert [s["sha256"] for s in again["shards"]] == [s["sha256"] for s in first["shards"]]
+
+
+def test_an_empty_depth_file_is_named_in_one_line(tmp_path):
+    from endomix.simulate import load_ground_truth
+
+    src = write_generic(tmp_path / "seq", n=3)
+    (src / "depth.npy").write_bytes(b"")
+    r = CliRunner().invoke(app, ["build-depth", str(src), "--format", "generic", "--out", str(tmp_path / "d")])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert f"{src / 'depth.npy'} is not a readable .npy file (it is empty, 0 bytes)" in r.output
+    with pytest.raises(InputError, match=r"cannot read .*depth.npy: it is empty, 0 bytes"):
+        load_ground_truth(src)
+
+
+def test_a_missing_source_is_reported_as_missing_not_as_a_file(tmp_path):
+    for fmt in ("c3vd", "generic", "simcol3d", "endoslam"):
+        with pytest.raises(InputError, match=r"source .*nope not found; check the path"):
+            get_reader(fmt)(tmp_path / "nope")
+    (tmp_path / "f.txt").write_text("x")
+    with pytest.raises(InputError, match="is a file, not a folder"):
+        get_reader("c3vd")(tmp_path / "f.txt")
+
+
+def test_size_n_is_the_long_side_as_everywhere(tmp_path):
+    src = write_c3vd(tmp_path / "seq", n=3)  # 64x48 frames
+    r = CliRunner().invoke(app, ["build-depth", str(src), "--format", "c3vd", "--out", str(tmp_path / "d"),
+                                 "--size", "32", "--max-gap", "1", "--points-per-pair", "20", "-q"])
+    assert r.exit_code == 0, r.output
+    assert ShardDataset(tmp_path / "d")[0].image_s.shape == (24, 32, 3)  # aspect kept, not 32x32

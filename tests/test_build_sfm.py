@@ -55,14 +55,25 @@ SIFT = SfmConfig(matcher="sift", max_gap=10, seed=0)
 # ---------------------------------------------------------------- real frames
 
 
-def test_bladder_sift_registers_and_labels_pass_ransac(tmp_path, bladder_frames):
+def test_bladder_sift_registers_and_labels_pass_ransac(tmp_path, bladder_frames, caplog):
+    import logging
+
     from endomix.labels.sfm.build import reconstruct_clip
 
     frames, mask = _bladder(bladder_frames)
     clip = make_clip(tmp_path / "bladder_c0000", frames, mask, "bladder_c0000")
-    res = reconstruct_clip(clip, SIFT, seed=0, export_dir=tmp_path / "colmap")
+    logger = logging.getLogger("endomix")  # the CLI tests switch its propagation off: listen on it directly
+    logger.addHandler(caplog.handler)
+    try:
+        with caplog.at_level(logging.INFO, logger="endomix"):
+            res = reconstruct_clip(clip, SIFT, seed=0, export_dir=tmp_path / "colmap")
+    finally:
+        logger.removeHandler(caplog.handler)
     q = res.record.quality
     assert q["registered_frames"] >= 8, q
+    # Mapping progress is reported as frames register (the last line: all of them, when all register).
+    progress = [r.getMessage() for r in caplog.records if r.getMessage().startswith("SfM mapping:")]
+    assert progress and progress[-1].endswith(f"of {len(frames)} frames registered"), progress
     assert q["points3D"] >= 200 and q["mean_reprojection_error"] < 1.5, q
     assert len(res.labels.pairs) >= 20 and q["corr_per_pair_min"] >= SIFT.min_corr_per_pair
     assert (tmp_path / "colmap" / "points3D.bin").is_file()
@@ -205,6 +216,9 @@ def test_build_writes_sfm_shards_and_reports_failures(local_build):
         assert g.attrs["label_type"] == "sfm"
         assert q["registered_frames"] == len(g["frames"]) >= 4
         assert g["cam_from_world"].shape == (len(g["frames"]), 4, 4)
+        # The camera model and its distortion sit next to K (schema version 2), as in the provenance.
+        assert g.attrs["camera_model"] == prov["camera"]["model"] == "SIMPLE_RADIAL"
+        np.testing.assert_allclose(g["distortion"][()], np.tile(prov["camera"]["dist"], (len(g["frames"]), 1)))
         assert prov["matcher"] == "sift" and prov["options"]["max_gap"] == 10
         assert len(prov["source_frame_indices"]) == len(g["frames"])
     assert (out / "colmap" / "bladder_c0000" / "images.bin").is_file()
@@ -251,6 +265,21 @@ def test_cli_build_sfm_and_bad_camera(small_clips, tmp_path):
         g = f["clips"]["bladder_c0000"]
         np.testing.assert_allclose(g["K"][0], [[150, 0, 95.5], [0, 150, 95.5], [0, 0, 1]], atol=1e-9)
         assert json.loads(g.attrs["provenance"])["camera"]["fixed"] is True
+
+
+def test_cli_build_sfm_where_every_clip_fails_exits_non_zero(small_clips, tmp_path):
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+
+    r = CliRunner().invoke(app, ["build-sfm", str(small_clips[2]), "--out", str(tmp_path / "d"),
+                                 "--matcher", "sift", "-q"])
+    assert r.exit_code == 2, r.output
+    assert "failed noise_c0000" in r.output and "no pairs were produced (1 unit(s) failed" in r.output
+    assert verify_dataset(tmp_path / "d")  # and what it left never verifies
+    r = CliRunner().invoke(app, ["build-sfm", str(small_clips[0]), "--out", str(tmp_path / "e"),
+                                 "--workers", "-1"])
+    assert r.exit_code == 2 and "--workers must be at least 1, got -1" in r.output
 
 
 # ---------------------------------------------------------------- unit tests
@@ -413,7 +442,7 @@ def test_endomatcher_slot_is_looked_up_lazily():
     except ImportError:
         has = False
     if has:
-        with pytest.raises(InputError, match="--weights"):
+        with pytest.raises(InputError, match="--checkpoint"):
             make_matcher(SfmConfig(matcher="endomatcher"))
     else:
         with pytest.raises(InputError, match="provided by matcher.inference"):

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, run
+from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, finish_build, run
 
 OptInt = int | None
 OptFloat = float | None
@@ -23,7 +23,8 @@ def register(app: typer.Typer) -> None:
             "--config", help="TOML recipe with a [build_synthetic] table.")] = None,
         pairs_per_image: Annotated[OptInt, typer.Option(help="Warps drawn per source frame.")] = None,
         seed: Annotated[OptInt, typer.Option(help="Build seed (unit i: SeedSequence([seed, i])).")] = None,
-        size: Annotated[OptInt, typer.Option(help="Side of the square frames, px (default 384).")] = None,
+        size: Annotated[OptInt, typer.Option(help="Long side N of the output frames, px: square crops, so "
+                                             "NxN (default 384).")] = None,
         domain: Annotated[str | None, typer.Option(help="Domain name written into the shards.")] = None,
         corr_per_pair: Annotated[OptInt, typer.Option(help="Correspondences sampled per pair.")] = None,
         corner_perturb: Annotated[OptFloat, typer.Option(help="Corner moves U(-p, p) x size.")] = None,
@@ -53,7 +54,6 @@ def register(app: typer.Typer) -> None:
 
         def body() -> None:
             from endomix.config import load_config
-            from endomix.errors import InputError
             from endomix.labels.synthetic import SyntheticConfig, build_synthetic, failed_pairs
 
             overrides = {
@@ -72,7 +72,7 @@ def register(app: typer.Typer) -> None:
                 "out": str(out), "shards": len(man["shards"]), "clips": t["clips"], "frames": t["frames"],
                 "pairs": t["pairs"], "correspondences": t["correspondences"],
                 "requested_pairs": man["synthetic"]["requested_pairs"], "failed_pairs": failed_pairs(man),
-                "failed_units": len(man["failures"]),
+                "failed_units": len(man["failures"]), "failed_inputs": man.get("input_failures", []),
             }
             if json_out:
                 emit_json(summary)
@@ -81,9 +81,6 @@ def register(app: typer.Typer) -> None:
                            f"{t['clips']} source frames in {len(man['shards'])} shard(s); "
                            f"{summary['failed_pairs']} of {summary['requested_pairs']} pairs skipped, "
                            f"{summary['failed_units']} source(s) failed")
-            if t["pairs"] == 0:
-                first = man["failures"][0]["reason"] if man["failures"] else "unknown"
-                raise InputError(f"no pairs were produced ({len(man['failures'])} source(s) failed; "
-                                 f"first: {first})")
+            finish_build(man, out)
 
         run(body, verbose, quiet)

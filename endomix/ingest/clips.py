@@ -27,6 +27,7 @@ import numpy as np
 
 from endomix.config import to_dict
 from endomix.errors import InputError
+from endomix.imagefiles import imread, imwrite
 from endomix.ingest.decode import (
     IMAGE_EXTS,
     VIDEO_EXTS,
@@ -36,6 +37,7 @@ from endomix.ingest.decode import (
     open_video,
 )
 from endomix.ingest.fov import FovParams, FovResult, detect_fov
+from endomix.locking import output_lock
 from endomix.progress import progress
 
 log = logging.getLogger(__name__)
@@ -171,7 +173,7 @@ class Clip:
         if not 0 <= i < self.n_frames:
             raise IndexError(f"frame {i} outside clip {self.clip_id} of {self.n_frames} frames")
         p = self.frame_path(i)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        img = imread(p, cv2.IMREAD_COLOR)
         if img is None:
             raise InputError(f"cannot read {p}; the clip is damaged, re-run endomix clip")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -184,7 +186,7 @@ class Clip:
     def fov_mask(self) -> np.ndarray:
         """The field-of-view mask, bool (H, W), true = inside."""
         p = self.path / "fov_mask.png"
-        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        m = imread(p, cv2.IMREAD_GRAYSCALE)
         if m is None:
             raise InputError(f"cannot read {p}; the clip is damaged, re-run endomix clip")
         return m > 127
@@ -230,7 +232,8 @@ def load_clip(path: str | Path) -> Clip:
 def find_clips(paths: list[str | Path] | str | Path) -> list[Path]:
     """Clip folders from clip folders and/or clips roots (a root's ``clips.json`` order, else sorted).
 
-    A root without ``clips.json`` (an interrupted run) yields its complete clip folders.
+    A root without ``clips.json`` (an interrupted run) is refused: its clip folders may be a part
+    of the input only. A ``clips.json`` whose clips are partly missing gives a warning naming them.
     """
     if isinstance(paths, (str, Path)):
         paths = [paths]
@@ -248,9 +251,8 @@ def find_clips(paths: list[str | Path] | str | Path) -> list[Path]:
                 raise InputError(f"{p / 'clips.json'} lists no complete clips; see its failures and re-run")
             missing = [cid for cid in index.get("clips", []) if not (p / cid / "clip.json").is_file()]
             if missing:
-                log.warning(
-                    "%s: %d clips listed in clips.json are missing (e.g. %s)", p, len(missing), missing[0]
-                )
+                log.warning("%s: %d clip(s) listed in clips.json are missing, used the other %d: %s", p,
+                            len(missing), len(found), ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""))
         elif p.is_dir():
             found = sorted(
                 (c for c in p.iterdir() if not c.name.startswith(".") and (c / "clip.json").is_file()),
@@ -258,6 +260,10 @@ def find_clips(paths: list[str | Path] | str | Path) -> list[Path]:
             )
             if not found:
                 raise InputError(f"no clips found in {p}; make them with endomix clip VIDEO --out {p}")
+            # clips.json is written last: without it the clip run that made these was interrupted, and
+            # using what is there would silently build on part of the input.
+            raise InputError(f"{p} holds {len(found)} clip(s) but no clips.json: its `endomix clip` run did "
+                             "not finish; re-run that command to complete it (or pass clip folders one by one)")
         else:
             raise InputError(f"clip folder or clips root not found: {p}")
         for f in found:
@@ -460,7 +466,7 @@ def _clip_complete(folder: Path, expect: dict[str, Any]) -> bool:
 
 def _write_png(path: Path, rgb_or_gray: np.ndarray, compression: int) -> None:
     img = rgb_or_gray if rgb_or_gray.ndim == 2 else cv2.cvtColor(rgb_or_gray, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
+    if not imwrite(path, img, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
         raise InputError(f"cannot write {path} (disk full or no permission?)")
 
 
@@ -663,7 +669,11 @@ def make_clips(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    with output_lock(out):  # a second `clip` into the same folder is refused, not interleaved
+        return _make_clips(inputs, out, cfg, command)
+
+
+def _make_clips(inputs: list[str | Path], out: Path, cfg: ClipConfig, command: str | None) -> ClipReport:
     report = ClipReport(out_dir=out)
     previous = _read_index(out / "clips.json") or {}
     prev_inputs = {r.get("input"): r for r in previous.get("inputs", []) if isinstance(r, dict)}

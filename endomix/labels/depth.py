@@ -31,6 +31,7 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.geometry import backproject, project, relative_pose, scale_intrinsics, scale_points, transform
+from endomix.ingest.clips import output_size
 from endomix.shards.format import ClipRecord
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,8 @@ class DepthLabelConfig:
         rel_threshold: occlusion check, relative depth disagreement allowed.
         neighbour_threshold: relative spread allowed among the 4 target pixels interpolated.
         frames_per_clip: frames per chunk (a long sequence becomes several clips).
-        size: output (width, height); None keeps the source size.
+        size: output size, as ``--size`` everywhere: an int is the long side (aspect kept), a
+            (width, height) pair is exact; None keeps the source size.
         seed, units_per_shard, encoding, jpeg_quality, executor, workers: build settings.
     """
 
@@ -70,7 +72,7 @@ class DepthLabelConfig:
     rel_threshold: float = 0.02
     neighbour_threshold: float = 0.1
     frames_per_clip: int = 150
-    size: tuple[int, int] | None = None
+    size: int | tuple[int, int] | None = None
     seed: int = 0
     units_per_shard: int = 4
     encoding: Literal["png", "jpeg", "raw"] = "png"
@@ -93,7 +95,9 @@ class DepthLabelConfig:
             raise InputError(f"oversample must be >= 1, got {self.oversample}")
         if not 0 < self.rel_threshold < 1 or not 0 < self.neighbour_threshold:
             raise InputError("rel_threshold must be in (0, 1) and neighbour_threshold > 0")
-        if self.size is not None and min(self.size) < 8:
+        if isinstance(self.size, int) and self.size < 8:
+            raise InputError(f"--size (the long side) must be at least 8, got {self.size}")
+        if isinstance(self.size, tuple) and min(self.size) < 8:
             raise InputError(f"--size must be at least 8x8, got {self.size[0]}x{self.size[1]}")
         if self.depth_scale is not None and not self.depth_scale > 0:
             raise InputError(f"depth_scale must be > 0, got {self.depth_scale}")
@@ -242,17 +246,28 @@ def _open(unit: dict[str, Any], cfg: DepthLabelConfig):
     )
 
 
-def plan_units(sources: list[str | Path], cfg: DepthLabelConfig) -> list[dict[str, Any]]:
-    """Open every source once and cut it into chunk work units (JSON-able dicts)."""
+def plan_units(sources: list[str | Path], cfg: DepthLabelConfig,
+               failures: list[dict[str, str]] | None = None) -> list[dict[str, Any]]:
+    """Open every source once and cut it into chunk work units (JSON-able dicts).
+
+    With a ``failures`` list, a source that cannot be opened is appended there as ``{"input",
+    "error"}`` and the others go on; without one, the first bad source raises.
+    """
     units: list[dict[str, Any]] = []
     used: set[str] = set()
     for src in sources:
         p = Path(src)
-        if not p.exists():
-            raise InputError(f"source not found: {p}")
-        seq = _open({"format": cfg.format, "path": str(p)}, cfg)
-        if seq.n_frames < 2:
-            raise InputError(f"{p}: {seq.n_frames} frame(s); a sequence needs at least 2")
+        try:
+            if not p.exists():
+                raise InputError(f"source not found: {p}")
+            seq = _open({"format": cfg.format, "path": str(p)}, cfg)
+            if seq.n_frames < 2:
+                raise InputError(f"{p}: {seq.n_frames} frame(s); a sequence needs at least 2")
+        except InputError as exc:
+            if failures is None:
+                raise
+            failures.append({"input": str(p), "error": str(exc)})
+            continue
         name, k = seq.name, 2
         while name in used:  # two sources with one folder name must not share clip ids
             name, k = f"{seq.name}-{k}", k + 1
@@ -287,7 +302,8 @@ def produce_depth_clip(
         raise InputError(f"{unit['path']}: now has {seq.n_frames} frames, fewer than when the build started")
     n = b - a
     w0, h0 = seq.size
-    w1, h1 = cfg.size if cfg.size is not None else (w0, h0)
+    spec = f"{cfg.size[0]}x{cfg.size[1]}" if isinstance(cfg.size, tuple) else cfg.size
+    w1, h1 = output_size((w0, h0), spec)
     sx, sy = w1 / w0, h1 / h0
     K = seq.K
     T = seq.cam_from_world[a:b]
@@ -354,6 +370,8 @@ def produce_depth_clip(
             pairs=np.array(pairs, np.int32).reshape(-1, 2),
             correspondences=corrs,
             K=np.repeat(K_out[None], n, axis=0),
+            camera_model="PINHOLE",  # readers give undistorted frames: K is the whole camera
+            distortion=np.zeros(0),
             cam_from_world=T,
             frame_ids=np.array(source_idx, np.int64),
             source=unit["path"],
@@ -393,11 +411,16 @@ def build_depth(
 
     if not sources:
         raise InputError("no sources given; pass one or more sequence folders")
-    units = plan_units(sources, cfg)
+    input_failures: list[dict[str, str]] = []
+    units = plan_units(sources, cfg, failures=input_failures)
+    if not units and input_failures:
+        raise InputError(f"all {len(input_failures)} source(s) failed; first: {input_failures[0]['error']}")
     log.info("%d sequence(s), %d clip(s) to label", len(sources), len(units))
     spec = BuildSpec(
         command=command,
-        config=to_dict(cfg),
+        # Execution options (workers, executor) never change the bytes, so they stay out of the build
+        # key: a resume with another worker count is the same build.
+        config={k: v for k, v in to_dict(cfg).items() if k not in ("workers", "executor")},
         seed=cfg.seed,
         units_per_shard=cfg.units_per_shard,
         encoding=cfg.encoding,
@@ -410,4 +433,5 @@ def build_depth(
         cfg,
         spec,
         executor=ExecutorConfig(kind=cfg.executor, workers=cfg.workers),
+        extra_manifest={"input_failures": input_failures},
     )

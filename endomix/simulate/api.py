@@ -24,6 +24,7 @@ import numpy as np
 from endomix import __version__
 from endomix.config import to_dict
 from endomix.errors import InputError
+from endomix.imagefiles import imwrite, video_path
 from endomix.progress import progress
 from endomix.simulate.camera import camera_rays, fov_mask, fov_radius_px, intrinsics
 from endomix.simulate.config import SimulateConfig
@@ -191,6 +192,10 @@ def simulate(
         raise InputError(
             f"output path {out_dir} exists and is not a folder; remove it or choose another --out"
         )
+    if out_dir.exists():
+        _check_replaceable(out_dir)
+    if cfg.video:
+        video_path(out_dir)  # refuse a path OpenCV's video writer cannot take before rendering anything
     t0 = time.perf_counter()
     sim = build(cfg)
     t_build = time.perf_counter() - t0
@@ -236,15 +241,36 @@ def simulate(
     return summary
 
 
+MARKER = ".endomix-simulate"  # written into every output: --overwrite replaces only folders holding it
+_WRITTEN = {MARKER, "frames", "depth.npy", "video.mp4", "cam_from_world.npy", "K.txt", "fov_mask.png",
+            "meta.json"}
+
+
+def _check_replaceable(out_dir: Path) -> None:
+    """Refuse to replace a folder that this command did not write, or that holds anything else."""
+    names = {p.name for p in out_dir.iterdir()}
+    if names and MARKER not in names:
+        raise InputError(f"--overwrite refuses to delete {out_dir}: it was not written by endomix simulate (no "
+                         f"{MARKER} marker); remove it yourself or choose another --out")
+    other = sorted(names - _WRITTEN)
+    frames = out_dir / "frames"
+    if frames.is_dir():
+        other += [f"frames/{p.name}" for p in sorted(frames.iterdir()) if not p.name.endswith(".png")]
+    if other:
+        raise InputError(f"--overwrite refuses to delete {out_dir}: it holds files endomix simulate did not "
+                         f"write ({', '.join(other[:3])}); move them or choose another --out")
+
+
 def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
     cfg = sim.cfg
+    (tmp / MARKER).write_text("written by endomix simulate; --overwrite may replace this folder\n")
     n, s = cfg.frames, cfg.size
     depth = np.lib.format.open_memmap(tmp / "depth.npy", mode="w+", dtype=np.float32, shape=(n, s, s))
     writer = None
     video = None
     if cfg.video:
         writer = cv2.VideoWriter(
-            str(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), float(cfg.fps), (s, s)
+            video_path(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), float(cfg.fps), (s, s)
         )
         if not writer.isOpened():
             raise InputError(
@@ -255,7 +281,7 @@ def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
         frames = render_frames(sim, range(n), threads)
         for i, rgb, dep in progress(frames, desc="simulate", total=n, unit="frame"):
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-            if not cv2.imwrite(str(tmp / "frames" / f"{i:06d}.png"), bgr):
+            if not imwrite(tmp / "frames" / f"{i:06d}.png", bgr):
                 raise InputError(f"could not write frame {i} under {tmp}; check disk space and permissions")
             depth[i] = dep
             if writer is not None:
@@ -267,7 +293,7 @@ def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
     del depth
     np.save(tmp / "cam_from_world.npy", sim.trajectory.cam_from_world.astype(np.float64))
     np.savetxt(tmp / "K.txt", sim.K, fmt="%.12g")
-    cv2.imwrite(str(tmp / "fov_mask.png"), sim.mask.astype(np.uint8) * 255)
+    imwrite(tmp / "fov_mask.png", sim.mask.astype(np.uint8) * 255)
     # meta.json last: its presence (with "complete": true) marks a finished clip.
     (tmp / "meta.json").write_text(json.dumps(_meta(sim, video), indent=2) + "\n")
     return video
