@@ -394,7 +394,7 @@ def test_doctor_reports_each_check_as_json():
     from endomix.cli import app
 
     r = CliRunner().invoke(app, ["doctor", "--json", "--weights", "/nonexistent/loftr.ckpt"])
-    assert r.exit_code == 0, r.output
+    assert r.exit_code == 1, r.output  # the default matcher's weights are not there either
     rows = {c["check"]: c for c in json.loads(r.output)["checks"]}
     assert {"torch", "cuda", "pycolmap", "kornia", "ray", "loftr weights", "free disk (cwd)"} <= set(rows)
     assert rows["pycolmap"]["ok"] and rows["pycolmap"]["value"].startswith("4.")

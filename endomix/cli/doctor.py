@@ -20,6 +20,31 @@ def _version(name: str) -> str | None:
     return str(getattr(mod, "__version__", "?"))
 
 
+def matcher_checks(weights: str | None, cuda: bool) -> list[dict[str, Any]]:
+    """One row per seed matcher's weights (endomix.weights), then whether the default matcher can run."""
+    from endomix.labels.sfm.config import SfmConfig
+    from endomix.labels.sfm.matchers import choose_matcher
+    from endomix.weights import WEIGHT_FILES, describe
+
+    rows: list[dict[str, Any]] = [{"check": "sift", "ok": True, "value": "built in (OpenCV)", "advice": ""}]
+    found = {"sift": True}
+    for name in WEIGHT_FILES:
+        d = describe(name, weights)
+        found[name] = bool(d["ok"])
+        advice = str(d["advice"]) + ("; --matcher sift works offline" if not d["ok"] else "")
+        rows.append({"check": f"{name} weights", "ok": d["ok"], "value": d["where"], "advice": advice if not d["ok"]
+                     else ""})
+    rows.append({"check": "endomatcher weights", "ok": True, "value": "a checkpoint from `endomix train`, passed "
+                 "with --weights", "advice": ""})
+    default = SfmConfig()
+    chosen, reason = choose_matcher(default, "cuda" if cuda else "cpu")
+    ok = found.get(chosen.matcher, False)
+    rows.append({"check": "default matcher", "ok": ok, "value": f"{default.matcher} -> {reason}",
+                 "advice": "" if ok else f"its weights are missing: {describe(chosen.matcher, weights)['advice']}, "
+                 "or use --matcher sift"})
+    return rows
+
+
 def checks(weights: str | None = None) -> list[dict[str, Any]]:
     """One row per check: name, ok, value, advice (empty when ok)."""
     rows: list[dict[str, Any]] = []
@@ -41,16 +66,7 @@ def checks(weights: str | None = None) -> list[dict[str, Any]]:
         v = _version(name)
         rows.append({"check": name if name != "cv2" else "opencv", "ok": v is not None,
                      "value": v or "missing", "advice": "" if v else advice})
-    from endomix.labels.sfm.loftr import find_weights, weight_candidates
-
-    found = find_weights(weights)
-    target = weight_candidates(weights)[0]
-    looked = ", ".join(str(p) for p in weight_candidates(weights))
-    rows.append({"check": "loftr weights", "ok": found is not None,
-                 "value": str(found) if found else f"not found (looked in {looked})",
-                 "advice": "" if found else (f"copy kornia's loftr_outdoor.ckpt to {target} or pass "
-                                             "--weights; "
-                                             "--matcher sift works offline")})
+    rows += matcher_checks(weights, rows[1]["ok"] if len(rows) > 1 and rows[1]["check"] == "cuda" else False)
     free = shutil.disk_usage(Path.cwd()).free / 2**30
     rows.append({"check": "free disk (cwd)", "ok": free > 5, "value": f"{free:.1f} GiB",
                  "advice": "" if free > 5 else "under 5 GiB free: datasets of many clips need tens of GiB"})
@@ -61,23 +77,29 @@ def checks(weights: str | None = None) -> list[dict[str, Any]]:
 def register(app: typer.Typer) -> None:
     @app.command("doctor")
     def doctor(
-        weights: Annotated[str | None, typer.Option("--weights", help="Look for LoFTR weights here.")] = None,
+        weights: Annotated[str | None, typer.Option("--weights", help="Look for weights here (a file or a "
+                                                    "folder), as build-sfm --weights.")] = None,
         json_out: JsonOut = False,
         verbose: Verbose = False,
         quiet: Quiet = False,
     ) -> None:
-        """Report versions, GPU, LoFTR weights, Ray and free disk, with what to do about each gap.
+        """Report versions, GPU, every matcher's weights, Ray and free disk, with what to do about each gap.
+
+        Exits non-zero when something required is missing, the default matcher's weights included.
 
         Example: endomix doctor --json
         """
 
         def body() -> None:
             rows = checks(weights)
+            optional = ("cuda", "ray")
+            needed = [r["ok"] for r in rows if r["check"] not in optional and not r["check"].endswith(" weights")]
             if json_out:
-                needed = [r["ok"] for r in rows if r["check"] not in ("cuda", "ray", "loftr weights")]
                 emit_json({"ok": all(needed), "checks": rows})
-                return
-            typer.echo(table([{**r, "ok": "yes" if r["ok"] else "NO"} for r in rows],
-                             ["check", "ok", "value", "advice"]))
+            else:
+                typer.echo(table([{**r, "ok": "yes" if r["ok"] else "NO"} for r in rows],
+                                 ["check", "ok", "value", "advice"]))
+            if not all(needed):
+                raise typer.Exit(1)
 
         run(body, verbose, quiet)

@@ -4,12 +4,16 @@
 :class:`InputError` with the reason, which the builder records as a failure). ``produce_sfm`` is the
 builder's producer; ``build_sfm`` builds a dataset with one clip per shard, so an interrupted build
 redoes only unfinished clips. Each reconstruction is also exported in COLMAP's format to
-``DATASET/colmap/<clip_id>/``.
+``DATASET/colmap/<clip_id>/``. Seed features and matches are cached per clip in hloc's layout under
+``DATASET/cache/<clip_id>/`` (or ``cache_dir``), reused by re-runs with the same matcher settings and
+removed when the clip's shard is complete unless ``keep_cache``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -23,23 +27,25 @@ from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
 from endomix.geometry import erode_mask
 from endomix.labels.sfm.colmap import SparseModel, parse_camera, reconstruct
-from endomix.labels.sfm.config import SfmConfig
+from endomix.labels.sfm.config import LIGHTGLUE_MATCHERS, SfmConfig
 from endomix.labels.sfm.labels import LabelResult, label_model
-from endomix.labels.sfm.matchers import make_matcher, match_clip
+from endomix.labels.sfm.matchers import choose_matcher, make_matcher, match_clip
 from endomix.labels.sfm.pairs import sfm_pairs
 from endomix.shards.format import ClipRecord
 
 log = logging.getLogger(__name__)
 
 COLMAP_DIR = "colmap"
+CACHE_DIR = "cache"
 
 
 @dataclass(frozen=True)
 class ProducerConfig:
-    """What the producer needs beyond the clip: the SfM config and where to export COLMAP models."""
+    """What the producer needs beyond the clip: the SfM config, where to export COLMAP models and cache."""
 
     sfm: SfmConfig
     colmap_dir: str | None = None
+    cache_dir: str | None = None
 
 
 @dataclass
@@ -50,6 +56,7 @@ class ClipResult:
     model: SparseModel
     labels: LabelResult
     seconds: dict[str, float]
+    cache_hits: dict[str, int] | None = None
 
 
 def _device(cfg: SfmConfig) -> str:
@@ -60,13 +67,44 @@ def _device(cfg: SfmConfig) -> str:
     return resolve_device(cfg.device)
 
 
+def resolve_seed(cfg: SfmConfig) -> tuple[SfmConfig, str, str]:
+    """The config with ``auto`` resolved for this machine, the reason, and the device it runs on."""
+    from endomix.labels.sfm.loftr import resolve_device
+
+    chosen, reason = choose_matcher(cfg, resolve_device(cfg.device))
+    return chosen, reason, _device(chosen)
+
+
+def _cache_key(cfg: SfmConfig, clip, device: str) -> dict[str, Any]:
+    """What decides a clip's seed matches: the matcher's settings, the device and the clip's bytes."""
+    prefix = {"sift": "sift_", "loftr": "loftr_"}.get(cfg.matcher, "lightglue_")
+    fields = {k: v for k, v in to_dict(cfg).items() if k.startswith(prefix)}
+    if prefix != "lightglue_":
+        # merged dense keypoints depend on the whole pair graph (LightGlue caches per pair instead)
+        fields.update(window=cfg.window, long_gaps=list(cfg.long_gaps), max_gap=cfg.max_gap, cell_px=cfg.cell_px)
+    h = hashlib.sha256((clip.path / "clip.json").read_bytes())
+    for p in (clip.path / "fov_mask.png", clip.frame_path(0), clip.frame_path(clip.n_frames - 1)):
+        if p.is_file():
+            h.update(p.read_bytes())
+    return {"matcher": cfg.matcher, "weights": cfg.weights, "mask_erode_px": cfg.mask_erode_px,
+            "device": device, "clip": clip.clip_id, "clip_sha256": h.hexdigest(), **fields}
+
+
 def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
                      export_dir: str | Path | None = None,
-                     rng: np.random.Generator | None = None) -> ClipResult:
-    """Run the SfM pipeline on one clip folder; raise InputError when it cannot be labelled."""
+                     rng: np.random.Generator | None = None,
+                     cache_dir: str | Path | None = None) -> ClipResult:
+    """Run the SfM pipeline on one clip folder; raise InputError when it cannot be labelled.
+
+    ``matcher = "auto"`` is resolved for this machine first (logged, and recorded with its reason in
+    the record's provenance). With ``cache_dir`` the seed features and matches are cached there.
+    """
     from endomix.ingest.clips import load_clip
 
     clip = load_clip(clip_path)
+    requested = cfg.matcher
+    cfg, reason, device = resolve_seed(cfg)
+    log.info("%s: seed matcher %s", clip.clip_id, reason)
     t0 = time.perf_counter()
     frames = [clip.read_frame(i) for i in range(clip.n_frames)]
     if len(frames) < cfg.min_registered:
@@ -78,12 +116,17 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         raise InputError(f"clip {clip.clip_id}: fov_mask.png is {mask.shape[::-1]}, frames are {w}x{h}")
     camera = parse_camera(cfg.camera, w, h)
     pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap)
-    matcher = make_matcher(cfg, _device(cfg))
+    matcher = make_matcher(cfg, device)
+    cache = None
+    if cache_dir is not None:
+        from endomix.labels.sfm.cache import FeatureCache
+
+        cache = FeatureCache(cache_dir, _cache_key(cfg, clip, device))
     t1 = time.perf_counter()
-    graph = match_clip(matcher, frames, [mask] * len(frames), pairs, cfg.cell_px, cfg.mask_erode_px)
+    graph = match_clip(matcher, frames, [mask] * len(frames), pairs, cfg.cell_px, cfg.mask_erode_px, cache)
     t2 = time.perf_counter()
     log.info("%s: %d pairs, %d matches", clip.clip_id, len(pairs), graph.num_matches)
-    model = reconstruct(graph, np.arange(len(frames)), w, h, camera, cfg, seed, export_dir)
+    model = reconstruct(graph, np.arange(len(frames)), w, h, camera, cfg, seed, export_dir, frames)
     t3 = time.perf_counter()
     n_reg = len(model.frame_ids)
     need = max(cfg.min_registered, int(np.ceil(cfg.min_registered_ratio * len(frames))))
@@ -95,7 +138,10 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     if len(labels.pairs) == 0:
         raise InputError(f"SfM registered {n_reg} frames but no pair kept >= {cfg.min_corr_per_pair} "
                          "correspondences after the visibility, occlusion and RANSAC checks")
+    # Timings and cache hits are logged, never stored: the shard's bytes depend on the inputs only.
     seconds = {"load": t1 - t0, "matching": t2 - t1, "mapping": t3 - t2, "labelling": t4 - t3}
+    log.info("%s: %s; cache hits %s", clip.clip_id, ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items()),
+             cache.hits if cache is not None else "-")
     quality = {
         "frames_total": len(frames),
         "registered_frames": n_reg,
@@ -115,6 +161,10 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "source_frame_indices": [int(clip.source_frame_indices[i]) for i in model.frame_ids],
         "frame_ids": "clip frame indices of the registered frames",
         "matcher": cfg.matcher,
+        "matcher_requested": requested,
+        "matcher_choice": reason,
+        "matcher_device": device,
+        "matcher_config": getattr(matcher, "config", None),
         "camera": {"spec": cfg.camera, "model": model.camera_model,
                    "colmap_params": model.camera_params.tolist(), "dist": model.dist.tolist(),
                    "fixed": camera.fixed},
@@ -137,7 +187,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         provenance=provenance,
         quality=quality,
     )
-    return ClipResult(rec, model, labels, seconds)
+    return ClipResult(rec, model, labels, seconds, dict(cache.hits) if cache is not None else None)
 
 
 def produce_sfm(unit: dict[str, Any], rng: np.random.Generator, config: ProducerConfig) -> list[ClipRecord]:
@@ -147,22 +197,32 @@ def produce_sfm(unit: dict[str, Any], rng: np.random.Generator, config: Producer
     if config.colmap_dir is not None and config.sfm.export_colmap:
         export = Path(config.colmap_dir) / f".{unit['id']}.tmp"
         shutil.rmtree(export, ignore_errors=True)
+    cache = Path(config.cache_dir) / unit["id"] if config.cache_dir is not None else None
     try:
-        res = reconstruct_clip(unit["path"], config.sfm, seed, export, rng)
+        res = reconstruct_clip(unit["path"], config.sfm, seed, export, rng, cache)
     except BaseException:
         if export is not None:
             shutil.rmtree(export, ignore_errors=True)
         raise
     if export is not None:
         final = Path(config.colmap_dir) / unit["id"]
+        # COLMAP's image_path for this model: the clip's own frames (names match the database's),
+        # linked by a relative path so the dataset and the clips can move together.
+        (export / "images").symlink_to(os.path.relpath(Path(unit["path"]) / "frames", final))
         shutil.rmtree(final, ignore_errors=True)
         export.rename(final)
     return [res.record]
 
 
 def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
-              executor: ExecutorConfig | None = None) -> dict[str, Any]:
-    """Build an SfM-labelled dataset from clip folders or clips roots; returns the manifest."""
+              executor: ExecutorConfig | None = None, cache_dir: str | Path | None = None,
+              keep_cache: bool = False, use_cache: bool = True) -> dict[str, Any]:
+    """Build an SfM-labelled dataset from clip folders or clips roots; returns the manifest.
+
+    ``matcher = "auto"`` is resolved once for this machine (logged; the choice and its reason go to
+    the manifest's ``seed_matcher``). Seed caches live in ``cache_dir`` (default ``OUT/cache``), one
+    folder per clip, and are removed when the clip's shard is complete unless ``keep_cache``.
+    """
     from endomix.ingest.clips import find_clips, load_clip
     from endomix.shards.builder import BuildSpec, build_dataset
 
@@ -175,16 +235,34 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     if len(set(ids)) != len(ids):
         dup = next(i for i in ids if ids.count(i) > 1)
         raise InputError(f"clip id {dup!r} appears twice in the inputs; pass each clip once")
+    requested = cfg.matcher
+    cfg, reason, device = resolve_seed(cfg)
+    log.info("seed matcher: %s", reason)
+    # Fail before starting workers when the seed cannot run at all (one line, with the fix).
     if cfg.matcher == "loftr":
-        # Fail before starting workers when LoFTR cannot run at all (one line, with the fix).
         from endomix.labels.sfm.loftr import load_loftr
 
         load_loftr(cfg.weights, cfg.loftr_allow_random, cfg.loftr_download, cfg.loftr_min_conf, cfg.seed)
+    elif cfg.matcher in LIGHTGLUE_MATCHERS:
+        from endomix.weights import resolve
+
+        resolve(cfg.matcher, cfg.weights)
     ex = executor or ExecutorConfig()
-    if ex.num_gpus_per_task == 0 and cfg.matcher != "sift" and _device(cfg) == "cuda":
+    if ex.num_gpus_per_task == 0 and device == "cuda":
         ex = ExecutorConfig(ex.kind, ex.workers, ex.ray_address, ex.num_cpus_per_task, 1.0)
     out = Path(out)
     spec = BuildSpec(command="build-sfm", config=to_dict(cfg), seed=cfg.seed, units_per_shard=1,
                      encoding="png")
     colmap_dir = str((out / COLMAP_DIR).resolve()) if cfg.export_colmap else None
-    return build_dataset(out, units, produce_sfm, ProducerConfig(cfg, colmap_dir), spec, ex)
+    cache_root = Path(cache_dir) if cache_dir is not None else out / CACHE_DIR
+    producer = ProducerConfig(cfg, colmap_dir, str(cache_root.resolve()) if use_cache else None)
+    seed_info = {"requested": requested, "chosen": cfg.matcher, "reason": reason, "device": device}
+    man = build_dataset(out, units, produce_sfm, producer, spec, ex, extra_manifest={"seed_matcher": seed_info})
+    if use_cache and not keep_cache:
+        from endomix.labels.sfm.cache import remove
+
+        # build_dataset returns once every shard is complete (one clip per shard, failures included)
+        if len(man["shards"]) == len(units):
+            for u in units:
+                remove(cache_root / u["id"])
+    return man

@@ -10,6 +10,7 @@ convention plus the distortion parameters of the camera model.
 from __future__ import annotations
 
 import logging
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -166,7 +167,8 @@ def mapping_focal_factors(cfg: SfmConfig, fixed_intrinsics: bool) -> tuple[float
 
 
 def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height: int, camera: CameraSpec,
-                cfg: SfmConfig, seed: int, export_dir: str | Path | None = None) -> SparseModel:
+                cfg: SfmConfig, seed: int, export_dir: str | Path | None = None,
+                frames: list[np.ndarray] | None = None) -> SparseModel:
     """Write the keypoint graph to a COLMAP database, verify pairs, map, keep the largest model.
 
     ``frame_ids[i]`` is the clip frame index of graph image ``i``. Mapping starts from a focal of
@@ -175,7 +177,9 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
     from each of ``retry_focal_factors`` in turn, until one reaches that count; the model with the
     most registered frames is kept, ties going to the earlier attempt (docs/sfm.md, "Retries").
     Raises :class:`InputError` when no model is found. With ``export_dir`` the model is also written
-    there in COLMAP's binary format (cameras.bin, images.bin, points3D.bin, ...).
+    there in COLMAP's binary format (cameras.bin, images.bin, points3D.bin, ...) next to the
+    ``database.db`` it was mapped from (cameras, images, keypoints, matches, two-view geometries);
+    with ``frames`` (RGB, graph order) each point's colour is the mean of its observations' pixels.
     """
     import pycolmap
 
@@ -267,8 +271,28 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
         model.mapping_attempts = attempts
         if export_dir is not None:
             Path(export_dir).mkdir(parents=True, exist_ok=True)
+            if frames is not None:
+                _colour_points(rec, {iid: frames[i] for i, iid in enumerate(image_ids)})
             rec.write(str(export_dir))
+            shutil.copyfile(db_path, Path(export_dir) / "database.db")
     return model
+
+
+def _colour_points(rec, image_of: dict[int, np.ndarray]) -> None:
+    """Set every 3D point's colour to the mean RGB of the frame pixels at its observations."""
+    for pid in rec.points3D:
+        p = rec.points3D[pid]
+        acc = np.zeros(3)
+        n = 0
+        for e in p.track.elements:
+            img = image_of[e.image_id]
+            x, y = rec.images[e.image_id].points2D[e.point2D_idx].xy - 0.5  # COLMAP -> integer centres
+            c, r = int(round(x)), int(round(y))
+            if 0 <= r < img.shape[0] and 0 <= c < img.shape[1]:
+                acc += img[r, c, :3]
+                n += 1
+        if n:
+            p.color = np.clip(np.rint(acc / n), 0, 255).astype(np.uint8)
 
 
 def _to_numpy(rec, id_to_frame: dict[int, int], width: int, height: int, num_models: int) -> SparseModel:

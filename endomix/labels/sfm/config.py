@@ -12,7 +12,8 @@ from typing import Literal
 from endomix.errors import InputError
 
 CAMERA_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "OPENCV")
-MATCHERS = ("loftr", "sift", "endomatcher")
+MATCHERS = ("auto", "sift", "disk-lightglue", "aliked-lightglue", "loftr", "endomatcher")
+LIGHTGLUE_MATCHERS = ("disk-lightglue", "aliked-lightglue")
 
 
 @dataclass(frozen=True)
@@ -20,8 +21,9 @@ class SfmConfig:
     """Everything that decides the labels of one clip (and so the dataset's bytes)."""
 
     # what to run
-    matcher: Literal["loftr", "sift", "endomatcher"] = "loftr"
-    weights: str | None = None            # LoFTR / EndoMatcher checkpoint
+    # auto: decided per device by ``matchers.choose_matcher`` (docs/sfm.md, "Choosing the seed")
+    matcher: Literal["auto", "sift", "disk-lightglue", "aliked-lightglue", "loftr", "endomatcher"] = "auto"
+    weights: str | None = None            # a weights file or folder (endomix.weights), or an EndoMatcher checkpoint
     camera: str = "SIMPLE_RADIAL"         # a COLMAP model name, or a K.txt file of fixed intrinsics
     domain: str = "endoscopy"
     seed: int = 0
@@ -36,6 +38,19 @@ class SfmConfig:
     sift_ratio: float = 0.8
     sift_mutual: bool = True
     mask_erode_px: int = 4                # FOV border eroded before detecting and labelling
+    # DISK / ALIKED + LightGlue (lightglue.py); weights from endomix.weights
+    lightglue_max_keypoints: int = 2048   # per frame, strongest inside the eroded FOV
+    lightglue_detection_threshold: float = 0.0  # detector score floor (the budget does the cutting)
+    lightglue_filter_threshold: float = 0.1     # LightGlue match score floor (its default)
+    lightglue_depth_confidence: float = 0.95    # adaptive depth (early exit), -1 = off
+    lightglue_width_confidence: float = 0.99    # adaptive width (point pruning), -1 = off
+    lightglue_max_side: int = 640         # frames larger than this are resized for the networks
+    lightglue_batch: int = 8              # frames / pairs per forward pass on a GPU (CPU: 1)
+    # auto on a CPU: the learned seed with fewer keypoints on a sparser pair graph (docs/sfm.md)
+    auto_cpu_matcher: str = "aliked-lightglue"
+    auto_cpu_max_keypoints: int = 1024
+    auto_cpu_window: int = 1
+    auto_cpu_long_gaps: tuple[int, ...] = (2, 4, 7, 10, 15, 20)
     # LoFTR
     loftr_allow_random: bool = False      # tests and speed benchmarks only; logged loudly
     loftr_download: bool = True           # try kornia's download when no local file is found
@@ -86,6 +101,13 @@ class SfmConfig:
 
     def validate(self) -> None:
         """Reject values that cannot work, with what to do."""
+        if self.matcher not in MATCHERS:
+            raise InputError(f"unknown matcher {self.matcher!r}; use one of {', '.join(MATCHERS)}")
+        if self.auto_cpu_matcher not in ("sift", *LIGHTGLUE_MATCHERS):
+            raise InputError(f"auto_cpu_matcher must be sift or one of {', '.join(LIGHTGLUE_MATCHERS)}, got "
+                             f"{self.auto_cpu_matcher!r}")
+        if self.lightglue_max_keypoints < 8 or self.auto_cpu_max_keypoints < 8:
+            raise InputError("lightglue_max_keypoints and auto_cpu_max_keypoints must be >= 8")
         if self.max_gap < 1:
             raise InputError(f"max_gap must be >= 1, got {self.max_gap}")
         if self.window < 1:

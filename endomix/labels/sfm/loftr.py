@@ -31,31 +31,20 @@ WEIGHTS_NAME = "loftr_outdoor.ckpt"
 
 
 def weight_candidates(weights: str | os.PathLike | None = None) -> list[Path]:
-    """Where LoFTR weights are looked for, in order: --weights, kornia's torch hub cache, ~/.cache."""
-    if weights:
-        return [Path(weights).expanduser()]
-    out = []
-    torch_home = os.environ.get("TORCH_HOME")
-    if torch_home:
-        out.append(Path(torch_home).expanduser() / "hub" / "checkpoints" / WEIGHTS_NAME)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    if xdg:
-        out.append(Path(xdg).expanduser() / "torch" / "hub" / "checkpoints" / WEIGHTS_NAME)
-    out.append(Path("~/.cache/torch/hub/checkpoints").expanduser() / WEIGHTS_NAME)
-    seen, uniq = set(), []
-    for p in out:
-        if p not in seen:
-            seen.add(p)
-            uniq.append(p)
-    return uniq
+    """Where LoFTR weights are looked for, in order (endomix.weights): --weights, $ENDOMIX_WEIGHTS_DIR,
+    kornia's torch hub cache, ~/.cache."""
+    from endomix.weights import candidate_dirs
+
+    return [p if (source == "explicit" and not p.is_dir()) else p / WEIGHTS_NAME
+            for source, p in candidate_dirs("loftr", weights)]
 
 
 def find_weights(weights: str | os.PathLike | None = None) -> Path | None:
     """The first existing LoFTR weights file, or None."""
-    for p in weight_candidates(weights):
-        if p.is_file():
-            return p
-    return None
+    from endomix.weights import find
+
+    r = find("loftr", weights)
+    return r.files["model"] if r is not None else None
 
 
 def resolve_device(device: str) -> str:

@@ -7,9 +7,12 @@ batch many); its per-pair coordinates are merged into per-image keypoints by
 :class:`~endomix.labels.sfm.keypoints.KeypointGraph` itself (``keypoint_graph``), and also offers the
 pairwise ``match`` for callers that want it.
 
-``make_matcher(cfg)`` is the registry: ``sift``, ``loftr`` (kornia, in ``loftr.py``) and
+``make_matcher(cfg)`` is the registry: ``sift``, ``disk-lightglue`` and ``aliked-lightglue``
+(kornia, in ``lightglue.py``; native keypoints like SIFT), ``loftr`` (kornia, in ``loftr.py``) and
 ``endomatcher``, which is looked up lazily in ``matcher.inference.EndoMatcherSeedMatcher`` (a class
 whose constructor takes a checkpoint path) so this package does not depend on the model code.
+``choose_matcher`` resolves the default ``auto`` for the device at hand (docs/sfm.md, "Choosing the
+seed").
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from endomix.errors import InputError
 from endomix.geometry import erode_mask, inside_mask
 
 if TYPE_CHECKING:
+    from endomix.labels.sfm.cache import FeatureCache
     from endomix.labels.sfm.config import SfmConfig
     from endomix.labels.sfm.keypoints import KeypointGraph
 
@@ -123,8 +127,40 @@ class SiftMatcher:
         return KeypointGraph([f[0] for f in feats], np.asarray(pairs, np.int32), matches, scores)
 
 
+AUTO_GPU_MATCHER = "aliked-lightglue"
+
+
+def choose_matcher(cfg: SfmConfig, device: str) -> tuple[SfmConfig, str]:
+    """Resolve ``matcher = "auto"`` for ``device`` (``cpu`` or ``cuda``): the config to run and why.
+
+    On a GPU: ``aliked-lightglue`` with the recipe's pair graph and keypoint budget. On a CPU:
+    ``auto_cpu_matcher`` with ``auto_cpu_max_keypoints`` on the sparser ``auto_cpu_window`` /
+    ``auto_cpu_long_gaps`` pair graph, which keeps a 150-frame clip to minutes (the measurements
+    behind both are in docs/sfm.md). Any other matcher is returned unchanged.
+    """
+    from dataclasses import replace
+
+    if cfg.matcher != "auto":
+        return cfg, f"{cfg.matcher} (set by the recipe or --matcher)"
+    if device == "cuda":
+        return (replace(cfg, matcher=AUTO_GPU_MATCHER),
+                f"auto on a GPU: {AUTO_GPU_MATCHER}, {cfg.lightglue_max_keypoints} keypoints, full pair graph")
+    if cfg.auto_cpu_matcher == "sift":
+        return replace(cfg, matcher="sift"), "auto on a CPU: sift (auto_cpu_matcher)"
+    out = replace(cfg, matcher=cfg.auto_cpu_matcher, lightglue_max_keypoints=cfg.auto_cpu_max_keypoints,
+                  window=cfg.auto_cpu_window, long_gaps=tuple(cfg.auto_cpu_long_gaps))
+    return out, (f"auto on a CPU: {cfg.auto_cpu_matcher}, {cfg.auto_cpu_max_keypoints} keypoints, pairs at gaps "
+                 f"1..{cfg.auto_cpu_window} + {','.join(str(g) for g in cfg.auto_cpu_long_gaps)} (no GPU)")
+
+
 def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
-    """The matcher named by ``cfg.matcher``: a SiftMatcher or a DenseMatcher."""
+    """The matcher named by ``cfg.matcher``: a SiftMatcher, a LightGlueMatcher or a DenseMatcher."""
+    if cfg.matcher == "auto":
+        raise InputError("matcher auto must be resolved first (matchers.choose_matcher)")
+    if cfg.matcher in ("disk-lightglue", "aliked-lightglue"):
+        from endomix.labels.sfm.lightglue import LightGlueMatcher
+
+        return LightGlueMatcher.from_config(cfg, device)
     if cfg.matcher == "sift":
         return SiftMatcher(cfg.sift_contrast, cfg.sift_max_keypoints, cfg.sift_ratio, cfg.sift_mutual,
                            cfg.mask_erode_px)
@@ -134,7 +170,8 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
         return LoftrMatcher.from_config(cfg, device)
     if cfg.matcher == "endomatcher":
         return _endomatcher(cfg)
-    raise InputError(f"unknown matcher {cfg.matcher!r}; use loftr, sift or endomatcher")
+    raise InputError(f"unknown matcher {cfg.matcher!r}; use auto, sift, disk-lightglue, aliked-lightglue, loftr "
+                     "or endomatcher")
 
 
 def _endomatcher(cfg: SfmConfig) -> DenseMatcher:
@@ -150,8 +187,29 @@ def _endomatcher(cfg: SfmConfig) -> DenseMatcher:
 
 
 def match_clip(matcher: object, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray], pairs: np.ndarray,
-               cell_px: float, erode_px: int = 4) -> KeypointGraph:
-    """Run any matcher on a clip's SfM pairs and return the keypoint graph COLMAP consumes."""
+               cell_px: float, erode_px: int = 4, cache: FeatureCache | None = None) -> KeypointGraph:
+    """Run any matcher on a clip's SfM pairs and return the keypoint graph COLMAP consumes.
+
+    With ``cache``, LightGlue matchers read and write per-image features and per-pair matches
+    (an interrupted run resumes where it stopped); other matchers reuse a complete cached graph.
+    """
+    if cache is not None and hasattr(matcher, "detect_many"):
+        return matcher.keypoint_graph(frames, masks, pairs, cache=cache)
+    ids = np.arange(len(frames))
+    if cache is not None:
+        graph = cache.get_graph(ids, pairs)
+        if graph is not None:
+            log.info("seed matches read from the cache %s", cache.folder)
+            return graph
+    graph = _match_clip(matcher, frames, masks, pairs, cell_px, erode_px)
+    if cache is not None:
+        h, w = frames[0].shape[:2]
+        cache.put_graph(graph, ids, (w, h))
+    return graph
+
+
+def _match_clip(matcher: object, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray], pairs: np.ndarray,
+                cell_px: float, erode_px: int) -> KeypointGraph:
     from endomix.labels.sfm.keypoints import merge_dense_matches
     from endomix.progress import progress
 
