@@ -198,6 +198,36 @@ def test_cache_is_hloc_layout_and_reruns_skip_it(built, sim_clip):
     assert miss.get_features(0) is None and not (cache / "features.h5").exists()
 
 
+def test_hybrid_adds_learned_matches_on_weak_sift_pairs(sim_clip):
+    """sift+aliked-lightglue: SIFT's graph where SIFT is strong, learned matches appended where weak."""
+    from endomix.ingest.clips import load_clip
+    from endomix.labels.sfm.matchers import make_matcher, match_clip
+    from endomix.labels.sfm.pairs import sfm_pairs
+
+    clip = load_clip(sim_clip[0])
+    frames = [clip.read_frame(i) for i in range(8)]
+    masks = [clip.fov_mask()] * 8
+    pairs = sfm_pairs(8, 1, (4,), 10)
+    sift = match_clip(make_matcher(SfmConfig(matcher="sift")), frames, masks, pairs, 2.0)
+    counts = np.array([len(m) for m in sift.matches])
+    cut = int(np.sort(counts)[-3]) + 1  # all but the two strongest pairs are weak
+    hyb = make_matcher(SfmConfig(matcher="sift+aliked-lightglue", hybrid_min_sift_matches=cut,
+                                 lightglue_max_keypoints=256))
+    g = match_clip(hyb, frames, masks, pairs, 2.0)
+    assert hyb.weak_pairs == int((counts < cut).sum()) == len(pairs) - 2
+    for p, (a, b) in enumerate(pairs):
+        n_sift = len(sift.matches[p])
+        assert np.array_equal(g.matches[p][:n_sift], sift.matches[p])  # SIFT's own matches first
+        extra = g.matches[p][n_sift:]
+        if counts[p] >= cut:
+            assert len(extra) == 0
+        else:
+            assert len(extra) > 30
+            assert (extra[:, 0] >= len(sift.keypoints[a])).all() and (extra[:, 1] >= len(sift.keypoints[b])).all()
+            assert (extra[:, 0] < len(g.keypoints[a])).all() and (extra[:, 1] < len(g.keypoints[b])).all()
+    assert all(np.array_equal(g.keypoints[i][:len(sift.keypoints[i])], sift.keypoints[i]) for i in range(8))
+
+
 def test_cache_removed_after_the_shard_unless_kept(sim_clip, tmp_path):
     from endomix.labels.sfm.build import build_sfm
 
@@ -237,7 +267,7 @@ def test_auto_choice_per_device_and_doctor(monkeypatch):
     cfg = SfmConfig()
     assert cfg.matcher == "auto"
     cpu, why = choose_matcher(cfg, "cpu")
-    assert cpu.matcher == cfg.auto_cpu_matcher and cpu.window == cfg.auto_cpu_window
+    assert cpu.matcher == cfg.auto_cpu_matcher == "sift+aliked-lightglue" and cpu.window == cfg.window
     assert cpu.lightglue_max_keypoints == cfg.auto_cpu_max_keypoints and "CPU" in why
     gpu, why = choose_matcher(cfg, "cuda")
     assert gpu.matcher == "aliked-lightglue" and gpu.window == cfg.window and "GPU" in why

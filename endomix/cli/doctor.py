@@ -38,9 +38,10 @@ def matcher_checks(weights: str | None, cuda: bool) -> list[dict[str, Any]]:
                  "with --weights", "advice": ""})
     default = SfmConfig()
     chosen, reason = choose_matcher(default, "cuda" if cuda else "cpu")
-    ok = found.get(chosen.matcher, False)
+    needs = chosen.matcher.split("+")[-1]  # a sift+<learned> hybrid needs the learned weights
+    ok = found.get(needs, False)
     rows.append({"check": "default matcher", "ok": ok, "value": f"{default.matcher} -> {reason}",
-                 "advice": "" if ok else f"its weights are missing: {describe(chosen.matcher, weights)['advice']}, "
+                 "advice": "" if ok else f"its weights are missing: {describe(needs, weights)['advice']}, "
                  "or use --matcher sift"})
     return rows
 

@@ -77,9 +77,10 @@ def resolve_seed(cfg: SfmConfig) -> tuple[SfmConfig, str, str]:
 
 def _cache_key(cfg: SfmConfig, clip, device: str) -> dict[str, Any]:
     """What decides a clip's seed matches: the matcher's settings, the device and the clip's bytes."""
-    prefix = {"sift": "sift_", "loftr": "loftr_"}.get(cfg.matcher, "lightglue_")
-    fields = {k: v for k, v in to_dict(cfg).items() if k.startswith(prefix)}
-    if prefix != "lightglue_":
+    prefixes = {"sift": ("sift_",), "loftr": ("loftr_",), "endomatcher": ("endomatcher",)}.get(
+        cfg.matcher, ("sift_", "lightglue_", "hybrid_") if "+" in cfg.matcher else ("lightglue_",))
+    fields = {k: v for k, v in to_dict(cfg).items() if k.startswith(prefixes)}
+    if cfg.matcher not in LIGHTGLUE_MATCHERS:
         # merged dense keypoints depend on the whole pair graph (LightGlue caches per pair instead)
         fields.update(window=cfg.window, long_gaps=list(cfg.long_gaps), max_gap=cfg.max_gap, cell_px=cfg.cell_px)
     h = hashlib.sha256((clip.path / "clip.json").read_bytes())
@@ -243,10 +244,10 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
         from endomix.labels.sfm.loftr import load_loftr
 
         load_loftr(cfg.weights, cfg.loftr_allow_random, cfg.loftr_download, cfg.loftr_min_conf, cfg.seed)
-    elif cfg.matcher in LIGHTGLUE_MATCHERS:
+    elif cfg.matcher in LIGHTGLUE_MATCHERS or "+" in cfg.matcher:
         from endomix.weights import resolve
 
-        resolve(cfg.matcher, cfg.weights)
+        resolve(cfg.matcher.split("+")[-1], cfg.weights)
     ex = executor or ExecutorConfig()
     if ex.num_gpus_per_task == 0 and device == "cuda":
         ex = ExecutorConfig(ex.kind, ex.workers, ex.ray_address, ex.num_cpus_per_task, 1.0)

@@ -12,8 +12,10 @@ from typing import Literal
 from endomix.errors import InputError
 
 CAMERA_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "OPENCV")
-MATCHERS = ("auto", "sift", "disk-lightglue", "aliked-lightglue", "loftr", "endomatcher")
+MATCHERS = ("auto", "sift", "disk-lightglue", "aliked-lightglue", "sift+disk-lightglue", "sift+aliked-lightglue",
+            "loftr", "endomatcher")
 LIGHTGLUE_MATCHERS = ("disk-lightglue", "aliked-lightglue")
+HYBRID_MATCHERS = ("sift+disk-lightglue", "sift+aliked-lightglue")
 
 
 @dataclass(frozen=True)
@@ -22,7 +24,8 @@ class SfmConfig:
 
     # what to run
     # auto: decided per device by ``matchers.choose_matcher`` (docs/sfm.md, "Choosing the seed")
-    matcher: Literal["auto", "sift", "disk-lightglue", "aliked-lightglue", "loftr", "endomatcher"] = "auto"
+    matcher: Literal["auto", "sift", "disk-lightglue", "aliked-lightglue", "sift+disk-lightglue",
+                     "sift+aliked-lightglue", "loftr", "endomatcher"] = "auto"
     weights: str | None = None            # a weights file or folder (endomix.weights), or an EndoMatcher checkpoint
     camera: str = "SIMPLE_RADIAL"         # a COLMAP model name, or a K.txt file of fixed intrinsics
     domain: str = "endoscopy"
@@ -46,11 +49,11 @@ class SfmConfig:
     lightglue_width_confidence: float = 0.99    # adaptive width (point pruning), -1 = off
     lightglue_max_side: int = 640         # frames larger than this are resized for the networks
     lightglue_batch: int = 8              # frames / pairs per forward pass on a GPU (CPU: 1)
-    # auto on a CPU: the learned seed with fewer keypoints on a sparser pair graph (docs/sfm.md)
-    auto_cpu_matcher: str = "aliked-lightglue"
+    # sift+<learned>: SIFT on every pair, the learned matcher on pairs where SIFT keeps fewer matches
+    hybrid_min_sift_matches: int = 100
+    # auto on a CPU (docs/sfm.md, "Choosing the seed"): this matcher, with this keypoint budget
+    auto_cpu_matcher: str = "sift+aliked-lightglue"
     auto_cpu_max_keypoints: int = 1024
-    auto_cpu_window: int = 1
-    auto_cpu_long_gaps: tuple[int, ...] = (2, 4, 7, 10, 15, 20)
     # LoFTR
     loftr_allow_random: bool = False      # tests and speed benchmarks only; logged loudly
     loftr_download: bool = True           # try kornia's download when no local file is found
@@ -103,9 +106,9 @@ class SfmConfig:
         """Reject values that cannot work, with what to do."""
         if self.matcher not in MATCHERS:
             raise InputError(f"unknown matcher {self.matcher!r}; use one of {', '.join(MATCHERS)}")
-        if self.auto_cpu_matcher not in ("sift", *LIGHTGLUE_MATCHERS):
-            raise InputError(f"auto_cpu_matcher must be sift or one of {', '.join(LIGHTGLUE_MATCHERS)}, got "
-                             f"{self.auto_cpu_matcher!r}")
+        if self.auto_cpu_matcher not in ("sift", *LIGHTGLUE_MATCHERS, *HYBRID_MATCHERS):
+            allowed = ", ".join(LIGHTGLUE_MATCHERS + HYBRID_MATCHERS)
+            raise InputError(f"auto_cpu_matcher must be sift or one of {allowed}, got {self.auto_cpu_matcher!r}")
         if self.lightglue_max_keypoints < 8 or self.auto_cpu_max_keypoints < 8:
             raise InputError("lightglue_max_keypoints and auto_cpu_max_keypoints must be >= 8")
         if self.max_gap < 1:

@@ -265,12 +265,21 @@ class LightGlueMatcher:
 
     def keypoint_graph(self, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray], pairs: np.ndarray,
                        cache: FeatureCache | None = None) -> KeypointGraph:
-        """Detect once per frame, match every pair; what ``cache`` holds is read instead of recomputed."""
+        """Detect once per frame of ``pairs``, match every pair; what ``cache`` holds is read, not recomputed.
+
+        Frames in no pair get no keypoints.
+        """
         from endomix.labels.sfm.keypoints import KeypointGraph, unique_one_to_one
         from endomix.progress import progress
 
         n = len(frames)
-        feats: list[Features | None] = [cache.get_features(i) if cache else None for i in range(n)]
+        pairs = np.asarray(pairs, np.int32).reshape(-1, 2)
+        used = set(np.unique(pairs).tolist())
+        h, w = frames[0].shape[:2]
+        empty = Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32),
+                         np.zeros((0, DESCRIPTOR_DIM), np.float32), (w, h))
+        feats: list[Features | None] = [(cache.get_features(i) if cache else None) if i in used else empty
+                                        for i in range(n)]
         todo = [i for i in range(n) if feats[i] is None]
         step = self.batch
         for k in progress(range(0, len(todo), step), desc=f"{self.features} detect",
@@ -280,7 +289,6 @@ class LightGlueMatcher:
                 feats[i] = f
                 if cache:
                     cache.put_features(i, f)
-        pairs = np.asarray(pairs, np.int32).reshape(-1, 2)
         results: list[tuple[np.ndarray, np.ndarray] | None] = [
             cache.get_matches(int(a), int(b)) if cache else None for a, b in pairs]
         todo_p = [p for p in range(len(pairs)) if results[p] is None]

@@ -127,6 +127,48 @@ class SiftMatcher:
         return KeypointGraph([f[0] for f in feats], np.asarray(pairs, np.int32), matches, scores)
 
 
+class HybridMatcher:
+    """SIFT on every pair, plus a learned native-keypoint matcher on the pairs where SIFT is weak.
+
+    A pair is weak when SIFT keeps fewer than ``min_matches`` matches. The learned matcher detects
+    only the frames of weak pairs; each frame's keypoints are its SIFT keypoints followed by its
+    learned ones, so a weak pair's learned matches index the second block. Tracks do not cross
+    between the two detectors' keypoints; COLMAP's incremental mapping links them through frames.
+    """
+
+    def __init__(self, sift: SiftMatcher, learned, min_matches: int = 100):
+        self.sift = sift
+        self.learned = learned
+        self.min_matches = int(min_matches)
+        self.name = f"sift+{learned.name}"
+        self.config = {"hybrid_min_sift_matches": self.min_matches, "learned": learned.config}
+        self.weak_pairs = 0
+
+    def keypoint_graph(self, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray],
+                       pairs: np.ndarray) -> KeypointGraph:
+        """SIFT graph, with the learned matches of its weak pairs added."""
+        from endomix.labels.sfm.keypoints import KeypointGraph
+
+        g = self.sift.keypoint_graph(frames, masks, pairs)
+        weak = np.array([p for p, m in enumerate(g.matches) if len(m) < self.min_matches], np.int64)
+        self.weak_pairs = int(len(weak))
+        log.info("%d of %d pairs have fewer than %d SIFT matches: adding %s matches there", len(weak),
+                 len(g.pairs), self.min_matches, self.learned.name)
+        if len(weak) == 0:
+            return g
+        lg = self.learned.keypoint_graph(frames, masks, g.pairs[weak])
+        off = [len(k) for k in g.keypoints]
+        keypoints = [np.concatenate([k, lk]).astype(np.float32) for k, lk in zip(g.keypoints, lg.keypoints,
+                                                                                  strict=True)]
+        matches, scores = list(g.matches), list(g.scores)
+        for k, p in enumerate(weak):
+            a, b = (int(v) for v in g.pairs[p])
+            lm = lg.matches[k] + np.array([off[a], off[b]], np.int64)
+            matches[p] = np.concatenate([g.matches[p], lm]).astype(np.int64).reshape(-1, 2)
+            scores[p] = np.concatenate([g.scores[p], lg.scores[k]]).astype(np.float32)
+        return KeypointGraph(keypoints, g.pairs, matches, scores)
+
+
 AUTO_GPU_MATCHER = "aliked-lightglue"
 
 
@@ -134,9 +176,9 @@ def choose_matcher(cfg: SfmConfig, device: str) -> tuple[SfmConfig, str]:
     """Resolve ``matcher = "auto"`` for ``device`` (``cpu`` or ``cuda``): the config to run and why.
 
     On a GPU: ``aliked-lightglue`` with the recipe's pair graph and keypoint budget. On a CPU:
-    ``auto_cpu_matcher`` with ``auto_cpu_max_keypoints`` on the sparser ``auto_cpu_window`` /
-    ``auto_cpu_long_gaps`` pair graph, which keeps a 150-frame clip to minutes (the measurements
-    behind both are in docs/sfm.md). Any other matcher is returned unchanged.
+    ``auto_cpu_matcher`` (``sift+aliked-lightglue``: SIFT everywhere, the learned matcher only on the
+    pairs where SIFT is weak) with ``auto_cpu_max_keypoints``; the measurements behind both are in
+    docs/sfm.md. Any other matcher is returned unchanged.
     """
     from dataclasses import replace
 
@@ -147,10 +189,10 @@ def choose_matcher(cfg: SfmConfig, device: str) -> tuple[SfmConfig, str]:
                 f"auto on a GPU: {AUTO_GPU_MATCHER}, {cfg.lightglue_max_keypoints} keypoints, full pair graph")
     if cfg.auto_cpu_matcher == "sift":
         return replace(cfg, matcher="sift"), "auto on a CPU: sift (auto_cpu_matcher)"
-    out = replace(cfg, matcher=cfg.auto_cpu_matcher, lightglue_max_keypoints=cfg.auto_cpu_max_keypoints,
-                  window=cfg.auto_cpu_window, long_gaps=tuple(cfg.auto_cpu_long_gaps))
-    return out, (f"auto on a CPU: {cfg.auto_cpu_matcher}, {cfg.auto_cpu_max_keypoints} keypoints, pairs at gaps "
-                 f"1..{cfg.auto_cpu_window} + {','.join(str(g) for g in cfg.auto_cpu_long_gaps)} (no GPU)")
+    out = replace(cfg, matcher=cfg.auto_cpu_matcher, lightglue_max_keypoints=cfg.auto_cpu_max_keypoints)
+    how = (f" on pairs where SIFT keeps < {cfg.hybrid_min_sift_matches} matches" if "+" in cfg.auto_cpu_matcher
+           else "")
+    return out, f"auto on a CPU: {cfg.auto_cpu_matcher}, {cfg.auto_cpu_max_keypoints} learned keypoints{how} (no GPU)"
 
 
 def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
@@ -161,6 +203,13 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
         from endomix.labels.sfm.lightglue import LightGlueMatcher
 
         return LightGlueMatcher.from_config(cfg, device)
+    if cfg.matcher in ("sift+disk-lightglue", "sift+aliked-lightglue"):
+        from dataclasses import replace
+
+        from endomix.labels.sfm.lightglue import LightGlueMatcher
+
+        learned = LightGlueMatcher.from_config(replace(cfg, matcher=cfg.matcher.split("+")[1]), device)
+        return HybridMatcher(make_matcher(replace(cfg, matcher="sift")), learned, cfg.hybrid_min_sift_matches)
     if cfg.matcher == "sift":
         return SiftMatcher(cfg.sift_contrast, cfg.sift_max_keypoints, cfg.sift_ratio, cfg.sift_mutual,
                            cfg.mask_erode_px)
