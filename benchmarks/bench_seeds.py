@@ -124,9 +124,10 @@ def run_one(name: str, matcher: str, clip: Path, gt: Path | None, fmt: str, out:
     ds = out / f"{name}-{matcher}"
     shutil.rmtree(ds, ignore_errors=True)
     cfg = SfmConfig(matcher=matcher, max_gap=20, seed=0, device=args.device,
-                    lightglue_max_keypoints=args.max_keypoints,
+                    lightglue_max_keypoints=args.max_keypoints, hybrid_min_sift_matches=args.hybrid_min,
+                    # the pure learned seeds get the sparse graph; sift and sift+<learned> the default one
                     **({"window": args.window, "long_gaps": tuple(args.long_gaps)}
-                       if matcher != "sift" or args.same_graph else {}))
+                       if matcher in ("disk-lightglue", "aliked-lightglue") or args.same_graph else {}))
     h = _Seconds()
     logging.getLogger("endomix").addHandler(h)
     t0 = time.perf_counter()
@@ -187,6 +188,8 @@ def main() -> None:
     ap.add_argument("--colon-seed", type=int, default=0)
     ap.add_argument("--bronchus-seed", type=int, default=11)
     ap.add_argument("--max-keypoints", type=int, default=1024, help="learned seeds' keypoint budget")
+    ap.add_argument("--hybrid-min", type=int, default=100, help="sift+<learned>: learned matching on pairs "
+                    "with fewer SIFT matches")
     ap.add_argument("--window", type=int, default=1, help="learned seeds' sequential window")
     ap.add_argument("--long-gaps", type=lambda s: [int(v) for v in s.split(",")], default=[2, 4, 7, 10, 15, 20])
     ap.add_argument("--same-graph", action="store_true", help="also give SIFT the learned seeds' pair graph")

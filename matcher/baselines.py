@@ -116,3 +116,34 @@ class LoftrBaseline:
                            np.asarray(r.scores, np.float32)[ok], None, (img0.shape[1], img0.shape[0]),
                            (img1.shape[1], img1.shape[0]), self.name,
                            {"size": self.size, "random": self.random}, {"n_raw": int(len(xy0))})
+
+
+class LightGlueBaseline:
+    """DISK or ALIKED + LightGlue through :mod:`endomix.labels.sfm.lightglue` (weights as build-sfm finds them).
+
+    Same protocol as the other baselines: both images at ``size x size`` with their FOV masks,
+    matches mapped back to the original pixels. Sparse (no PCK).
+    """
+
+    dense = False
+
+    def __init__(self, features: str = "disk", weights: str | None = None, size: int = 384, device: str = "cpu",
+                 max_keypoints: int = 2048, filter_threshold: float = 0.1):
+        from endomix.labels.sfm.lightglue import LightGlueMatcher
+        from endomix.labels.sfm.loftr import resolve_device
+
+        self.size = size
+        # erode_px 2: the same FOV erosion as the SIFT baseline
+        self.inner = LightGlueMatcher(features, weights, resolve_device(device), max_keypoints=max_keypoints,
+                                      filter_threshold=filter_threshold, max_side=max(size, 16), erode_px=2)
+        self.name = {"disk": "DISK+LightGlue", "aliked": "ALIKED+LightGlue"}[features]
+
+    def match(self, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> MatchResult:
+        """Match one pair; coordinates in the original images."""
+        im0, m0 = resize_pair_input(img0, mask0, self.size)
+        im1, m1 = resize_pair_input(img1, mask1, self.size)
+        r = self.inner.match(im0, im1, m0, m1)
+        return MatchResult(_to_original(r.xy0, self.size, img0.shape), _to_original(r.xy1, self.size, img1.shape),
+                           np.asarray(r.scores, np.float32), None, (img0.shape[1], img0.shape[0]),
+                           (img1.shape[1], img1.shape[0]), self.name, {"size": self.size, **self.inner.config},
+                           {"n_keypoints": int(len(r))})

@@ -313,9 +313,10 @@ def endomatcher_name(path: Path, taken: set[str]) -> str:
 
 def build_methods(cfg: EvalConfig, checkpoints: Sequence[str | Path] = (), random_presets: Sequence[str] = (),
                   sift: bool = False, loftr: bool = False, loftr_weights: str | None = None,
-                  loftr_random: bool = False) -> list[Any]:
-    """The methods of one evaluation, in row order: checkpoints, random EndoMatchers, SIFT, LoFTR."""
-    from matcher.baselines import LoftrBaseline, SiftFlannMatcher
+                  loftr_random: bool = False, learned: Sequence[str] = ()) -> list[Any]:
+    """The methods of one evaluation, in row order: checkpoints, random EndoMatchers, SIFT, LoFTR, then
+    ``learned`` (``disk`` / ``aliked``: DISK or ALIKED + LightGlue)."""
+    from matcher.baselines import LightGlueBaseline, LoftrBaseline, SiftFlannMatcher
 
     methods: list[Any] = []
     taken: set[str] = set()
@@ -333,8 +334,11 @@ def build_methods(cfg: EvalConfig, checkpoints: Sequence[str | Path] = (), rando
     if loftr:
         methods.append(LoftrBaseline(loftr_weights, loftr_random, cfg.input_size, cfg.device,
                                      cfg.loftr_min_conf, cfg.loftr_download, cfg.seed))
+    for features in learned:
+        methods.append(LightGlueBaseline(features, None, cfg.input_size, cfg.device))
     if not methods:
-        raise InputError("no method to evaluate: pass --checkpoint CKPT (repeatable), --sift and/or --loftr")
+        raise InputError("no method to evaluate: pass --checkpoint CKPT (repeatable), --sift, --loftr, "
+                         "--disk-lightglue and/or --aliked-lightglue")
     return methods
 
 

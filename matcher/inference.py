@@ -706,12 +706,24 @@ def save_png(path: str | Path, rgb: np.ndarray) -> Path:
 # ----------------------------------------------------------------------------------------------
 
 
-def match_files(model: torch.nn.Module, cfg: MatchConfig, images: list[Path] | None = None,
+def _match_baseline(method: Any, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray,
+                    cfg: MatchConfig) -> MatchResult:
+    """A baseline's matches (``method.match``, e.g. matcher.baselines.LightGlueBaseline), RANSAC as configured."""
+    r = method.match(img0, img1, mask0, mask1)
+    if cfg.ransac:
+        r.inliers = ransac_inliers(r.xy0, r.xy1, cfg.ransac_method, cfg.ransac_threshold, cfg.ransac_confidence,
+                                   cfg.ransac_max_iters)
+    return r
+
+
+def match_files(model: Any, cfg: MatchConfig, images: list[Path] | None = None,
                 sequence: Path | None = None, max_gap: int = 20, out: Path | None = None,
                 out_format: str = "npz",
                 png: Path | None = None, mask0: Path | None = None, mask1: Path | None = None,
                 weights: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Match two image files, or every pair of a sequence folder; write matches and PNGs.
+
+    ``model`` is an EndoMatcher, or a baseline method object with ``match(img0, img1, mask0, mask1)``.
 
     A pair writes ``out`` (.npz/.h5) and ``png`` as given. A sequence writes, per pair,
     ``out/<stem_a>__<stem_b>.<format>`` and ``png/<stem_a>__<stem_b>.png``, then ``out/summary.json``
@@ -735,7 +747,8 @@ def match_files(model: torch.nn.Module, cfg: MatchConfig, images: list[Path] | N
     rows = []
     for a, b in progress(pairs, desc="match", total=len(pairs)):
         t0 = time.perf_counter()
-        r = match_pair(model, imgs[a], imgs[b], cfg, masks[a], masks[b])
+        r = (match_pair(model, imgs[a], imgs[b], cfg, masks[a], masks[b]) if isinstance(model, torch.nn.Module)
+             else _match_baseline(model, imgs[a], imgs[b], masks[a], masks[b], cfg))
         dt = time.perf_counter() - t0
         extra = {"image0": str(paths[a]), "image1": str(paths[b]), "weights": weights or {}}
         stem = f"{paths[a].stem}__{paths[b].stem}"

@@ -27,6 +27,9 @@ def register(app: typer.Typer) -> None:
             "--random-preset", help="EndoMatcher row with random weights (tiny|base): plumbing.")] = None,
         sift: Annotated[bool, typer.Option("--sift", help="Add SIFT + FLANN (ratio test 0.8).")] = False,
         loftr: Annotated[bool, typer.Option("--loftr", help="Add LoFTR (kornia).")] = False,
+        disk_lightglue: Annotated[bool, typer.Option("--disk-lightglue", help="Add DISK + LightGlue (offline "
+                                                     "weights, endomix doctor).")] = False,
+        aliked_lightglue: Annotated[bool, typer.Option("--aliked-lightglue", help="Add ALIKED + LightGlue.")] = False,
         loftr_weights: Annotated[str | None, typer.Option(
             "--loftr-weights", help="LoFTR outdoor checkpoint (default: kornia's cache).")] = None,
         loftr_random: Annotated[bool, typer.Option(
@@ -74,8 +77,9 @@ def register(app: typer.Typer) -> None:
             cfg = load_config(EvalConfig, config, overrides, section="eval" if config else None)
             if loftr_random and not loftr:
                 raise InputError("--loftr-random needs --loftr")
+            learned = [f for f, on in (("disk", disk_lightglue), ("aliked", aliked_lightglue)) if on]
             methods = build_methods(cfg, checkpoint or [], random_preset or [], sift, loftr, loftr_weights,
-                                    loftr_random)
+                                    loftr_random, learned)
             rep = evaluate(methods, cfg, sequence or [], data or [], motion or [])
             full = {"rows": rep.rows, "columns": rep.columns, "details": rep.details, "data": rep.data,
                     "config": rep.config}

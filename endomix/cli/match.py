@@ -20,6 +20,9 @@ def register(app: typer.Typer) -> None:
                                              "apart, by position in the folder.")] = 20,
         checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="EndoMatcher checkpoint from "
                                                         "`endomix train`.")] = None,
+        method: Annotated[str, typer.Option("--method", help="endomatcher (default; needs --checkpoint), or "
+                                            "disk-lightglue / aliked-lightglue (offline weights, no "
+                                            "checkpoint).")] = "endomatcher",
         preset: Annotated[str | None, typer.Option("--preset", help="tiny|base (--random-weights).")] = None,
         random_weights: Annotated[bool, typer.Option("--random-weights", help="Random weights instead of a "
                                                      "checkpoint: plumbing and speed tests only.")] = False,
@@ -61,6 +64,8 @@ def register(app: typer.Typer) -> None:
         Example: endomix match a.png b.png --checkpoint runs/demo/best.pt --ransac --out m.npz --png m.png
 
         Example: endomix match --sequence frames/ --max-gap 5 --checkpoint best.pt --out matches/
+
+        Example: endomix match --method disk-lightglue a.png b.png --ransac --png m.png
         """
 
         def body() -> None:
@@ -81,7 +86,17 @@ def register(app: typer.Typer) -> None:
                 raise InputError(f"--format must be npz or h5, got {out_format!r}")
             if checkpoint is not None and random_weights:
                 raise InputError("--checkpoint and --random-weights exclude each other")
-            model, info = load_model(checkpoint, preset, random_weights, cfg.device)
+            if method not in ("endomatcher", "disk-lightglue", "aliked-lightglue"):
+                raise InputError(f"--method must be endomatcher, disk-lightglue or aliked-lightglue, got {method!r}")
+            if method != "endomatcher":
+                if checkpoint is not None or random_weights:
+                    raise InputError(f"--method {method} uses its own weights; drop --checkpoint/--random-weights")
+                from matcher.baselines import LightGlueBaseline
+
+                model = LightGlueBaseline(method.split("-")[0], None, cfg.input_size or 384, cfg.device)
+                info = {"method": method, **model.inner.weights_files}
+            else:
+                model, info = load_model(checkpoint, preset, random_weights, cfg.device)
             rows = match_files(model, cfg, images=images, sequence=sequence, max_gap=max_gap, out=out,
                                out_format=out_format, png=png, mask0=mask0, mask1=mask1, weights=info)
             if json_out:
