@@ -163,7 +163,7 @@ def table(rows: list[dict]) -> str:
     def pct(v):
         return "-" if v is None else f"{100 * v:.2f}%"
 
-    head = ("| data | seed | registered | labels/pair: gap 1-5 / 6-10 / 11-20 | median px | p95 px | <= 1 px | "
+    head = ("| data | matcher | registered | labels/pair: gap 1-5 / 6-10 / 11-20 | median px | p95 px | <= 1 px | "
             "<= 3 px | s: load / matching / mapping / labelling |")
     lines = [head, "|" + "---|" * 9]
     for r in rows:
