@@ -207,7 +207,8 @@ class LightGlueMatcher:
             if (sx, sy) != (1.0, 1.0):
                 # both detectors put pixel centres at integers, so the map is the resize's centre map
                 xy = scale_points(xy, sx, sy)
-            ok = inside_mask(erode_mask(mask, self.erode_px), xy)
+            # the score floor, for both detectors (DISK's own threshold already applied it)
+            ok = inside_mask(erode_mask(mask, self.erode_px), xy) & (sc > self.detection_threshold)
             xy, sc, de = xy[ok], sc[ok], de[ok]
             # Strongest first, ties by position, so the budget cut is deterministic.
             order = np.lexsort((xy[:, 0], xy[:, 1], -sc))[: self.max_keypoints]
