@@ -118,6 +118,7 @@ def test_option_names_agree_across_commands(command):
     if "--size" in opts:
         assert opts["--size"].help.startswith(("Long side N", "Resize: long side")), command
     if "--weights" in opts:
+        # --weights is for seed/baseline matcher weights only; EndoMatcher files go in --checkpoint.
         assert "LoFTR" in opts["--weights"].help and "EndoMatcher" not in opts["--weights"].help, command
     if command in ("match", "eval", "build-sfm"):
         assert "--checkpoint" in opts and "EndoMatcher" in opts["--checkpoint"].help

@@ -27,6 +27,9 @@ def register(app: typer.Typer) -> None:
             "--random-preset", help="EndoMatcher row with random weights (tiny|base): plumbing.")] = None,
         sift: Annotated[bool, typer.Option("--sift", help="Add SIFT + FLANN (ratio test 0.8).")] = False,
         loftr: Annotated[bool, typer.Option("--loftr", help="Add LoFTR (kornia).")] = False,
+        disk_lightglue: Annotated[bool, typer.Option("--disk-lightglue", help="Add DISK + LightGlue (offline "
+                                                     "weights, endomix doctor).")] = False,
+        aliked_lightglue: Annotated[bool, typer.Option("--aliked-lightglue", help="Add ALIKED + LightGlue.")] = False,
         loftr_weights: Annotated[str | None, typer.Option(
             "--weights", help="LoFTR weights file (default: kornia's cache).")] = None,
         loftr_weights_old: Annotated[str | None, typer.Option(
@@ -83,8 +86,9 @@ def register(app: typer.Typer) -> None:
 
                 logging.getLogger("endomix").warning("--loftr-weights is deprecated; use --weights")
                 weights = weights or loftr_weights_old
+            learned = [f for f, on in (("disk", disk_lightglue), ("aliked", aliked_lightglue)) if on]
             methods = build_methods(cfg, checkpoint or [], random_preset or [], sift, loftr, weights,
-                                    loftr_random)
+                                    loftr_random, learned)
             rep = evaluate(methods, cfg, sequence or [], data or [], motion or [])
             full = {"rows": rep.rows, "columns": rep.columns, "details": rep.details, "data": rep.data,
                     "config": rep.config}
