@@ -43,8 +43,11 @@ def sfm_world(T_gt: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def make_fake_sfm(tmp_path: Path, per_clip_sfi: bool = False):
-    """A clip of GT frames 2..21, upscaled x2, 16 of 20 frames 'registered', noisy exact labels."""
+def make_fake_sfm(tmp_path: Path, per_clip_sfi: bool = False, unscorable: int = 0):
+    """A clip of GT frames 2..21, upscaled x2, 16 of 20 frames 'registered', noisy exact labels.
+
+    ``unscorable`` extra labels per pair have their source in the image corner, outside the FOV
+    circle, where the ground truth has no depth."""
     gt_dir = write_generic(tmp_path / "gt", n=24)
     seq = get_reader("generic")(gt_dir)
     rng = np.random.default_rng(7)
@@ -69,11 +72,17 @@ def make_fake_sfm(tmp_path: Path, per_clip_sfi: bool = False):
                 (moved[:, 0] >= 0) & (moved[:, 0] <= w1 - 1) & (moved[:, 1] >= 0) & (moved[:, 1] <= h1 - 1)
             )
             c = np.concatenate([c[:, :2], moved], 1)[inside].astype(np.float32)
+            if unscorable:
+                corner = np.tile(np.array([[1.0, 1.0, 5.0, 5.0]], np.float32), (unscorable, 1))
+                c = np.concatenate([c, corner])
             pairs.append((a, b))
             corrs.append(c)
             # the error the audit must find: what float32 storage leaves of the noise
             noise.append(
-                np.linalg.norm(c[:, 2:].astype(np.float64) - scale_points(exact[inside, 2:], sx, sx), axis=1)
+                np.linalg.norm(
+                    c[: int(inside.sum()), 2:].astype(np.float64) - scale_points(exact[inside, 2:], sx, sx),
+                    axis=1,
+                )
             )
     frames = [cv2.resize(seq.read_frame(int(i)), (w1, h1), interpolation=cv2.INTER_LINEAR) for i in gidx]
     mask = cv2.resize(seq.fov_mask.astype(np.uint8), (w1, h1), interpolation=cv2.INTER_NEAREST) > 0
@@ -132,6 +141,29 @@ def test_audit_recovers_known_label_noise_and_similarity(tmp_path, per_clip_sfi)
     assert abs(clip["scale"] - 1 / SIM_S) < 1e-9
     assert clip["ate_rmse"] < 1e-9 and clip["rot_err_deg"] < 1e-5
     assert abs(clip["focal_rel_err"]) < 1e-12
+    assert o["labels"] == len(noise) and o["unscorable"] == 0
+    assert abs(o["within_3px_of_all"] - np.mean(noise <= 3)) < 1e-3
+    gaps = {r["gap"]: r for r in o["by_gap"]}
+    assert set(gaps) == {"1-5"} and gaps["1-5"]["labels"] == len(noise)
+
+
+def test_audit_scores_hidden_labels_and_counts_unscorable_ones(tmp_path):
+    """No label leaves the headline figures: hidden GT targets are scored, no-depth sources counted."""
+    ds, gt_dir, noise, corrs = make_fake_sfm(tmp_path, unscorable=3)
+    n_pairs = len(corrs)
+    res = audit_dataset(ds, [gt_dir], AuditConfig())
+    o = res.summary["overall"]
+    assert o["labels"] == len(noise) + 3 * n_pairs and o["unscorable"] == 3 * n_pairs
+    assert o["err_n"] == len(noise)
+    np.testing.assert_allclose(np.sort(res.errors), np.sort(noise), atol=1e-3)
+    # the unscorable labels count as misses in the share over all labels
+    assert abs(o["within_3px_of_all"] - np.sum(noise <= 3) / o["labels"]) < 1e-9
+    # an occlusion check nothing passes (rel < 0) hides every target: all still scored, same errors
+    res0 = audit_dataset(ds, [gt_dir], AuditConfig(rel_threshold=0.0))
+    o0 = res0.summary["overall"]
+    assert o0["gt_hidden"] == (o0["labels"] - o0["unscorable"]) / o0["labels"]
+    assert o0["err_hidden_n"] == len(noise) and o0["err_visible_n"] == 0
+    assert o0["err_median"] == o["err_median"] and o0["err_within_3px"] == o["err_within_3px"]
 
 
 def test_umeyama_recovers_scale_rotation_translation():

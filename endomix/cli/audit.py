@@ -50,8 +50,10 @@ def register(app: typer.Typer) -> None:
             from endomix.config import load_config
             from endomix.errors import InputError
             from endomix.report.audit import (
+                GAP_COLUMNS,
                 AuditConfig,
                 audit_dataset,
+                gap_rows,
                 table_rows,
                 write_overlays,
                 write_plots,
@@ -85,6 +87,9 @@ def register(app: typer.Typer) -> None:
             else:
                 rows, cols = table_rows(res.summary)
                 typer.echo(table(rows, cols))
+                if gap_rows(res.summary):
+                    typer.echo("\nby gap (all clips):")
+                    typer.echo(table(gap_rows(res.summary), GAP_COLUMNS))
                 for key in ("plots", "overlays"):
                     if key in res.summary:
                         typer.echo(

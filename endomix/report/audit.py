@@ -5,9 +5,10 @@ layout, or SimCol3D), each stored frame is mapped to its ground-truth frame thro
 provenance, and each label ``(x_s, x_t)`` of a pair is compared with where the ground truth sends
 ``x_s``: ``project(T_t<-s * backproject(x_s, D_s(x_s)))`` with ground-truth depth (bilinear, all 4
 neighbours valid and consistent) and poses, after scaling from the clip's size to the ground
-truth's. Labels whose source has no ground-truth depth, or whose ground-truth target is outside
-frame t or hidden there (the depth-consistency check of ``endomix.labels.depth``), are not scored
-but counted (``gt_hidden``): an SfM label there is wrong by construction.
+truth's. Every label is scored where the ground truth says where its source point goes (source depth,
+in front of camera t), also when that target is outside frame t or occluded there (``gt_hidden``,
+the depth-consistency check of ``endomix.labels.depth``; scored and counted). Labels with no
+source depth are ``unscorable``: their own count, and misses in ``within_3px_of_all``.
 
 Figures per pair, per clip and overall: median and 95th percentile error, shares within 1, 3 and
 5 px, density (labels per pair), coverage (share of the source FOV within ``radius`` px of a label)
@@ -286,24 +287,76 @@ class GroundTruth:
         return self.cache[i]
 
 
+# What the audit knows about each label's ground truth (``pair_errors``' status codes).
+GT_VISIBLE, GT_HIDDEN, GT_UNSCORABLE = 0, 1, 2
+GAP_BINS = ((1, 5), (6, 10), (11, 20), (21, None))
+
+
 def pair_errors(
     corr: np.ndarray, gt: GroundTruth, gs: int, gt_t: int, sx: float, sy: float, cfg: AuditConfig
-) -> tuple[np.ndarray, int]:
-    """Errors (px, clip resolution) of the labels of one pair; and how many had no visible GT."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Error (px, clip resolution) and ground-truth status of every label of one pair.
+
+    A label is scored wherever the ground truth says where its source point goes: the source has a
+    depth and the point lands in front of camera t. Its status says whether that ground-truth
+    target is visible (``GT_VISIBLE``) or outside frame t, its FOV, or occluded (``GT_HIDDEN``:
+    still scored, the distance to where the point projects). Labels without source depth or that
+    land behind the camera are ``GT_UNSCORABLE`` (error NaN): counted, never dropped.
+    """
     seq = gt.seq
-    if len(corr) == 0:
-        return np.zeros(0), 0
+    n = len(corr)
+    err = np.full(n, np.nan)
+    status = np.full(n, GT_UNSCORABLE, np.int8)
+    if n == 0:
+        return err, status
     xs_gt = scale_points(corr[:, :2], 1.0 / sx, 1.0 / sy)
     z = sample_depth_checked(gt.depth(gs), xs_gt, cfg.neighbour_threshold)
-    has_depth = np.isfinite(z)
+    idx = np.flatnonzero(np.isfinite(z))
     T_ts = relative_pose(seq.cam_from_world[gs], seq.cam_from_world[gt_t])
-    xy_t, z_t = reproject(xs_gt[has_depth], z[has_depth], seq.K, seq.K, T_ts)
-    keep, _ = target_checks(
+    xy_t, z_t = reproject(xs_gt[idx], z[idx], seq.K, seq.K, T_ts)
+    visible, _ = target_checks(
         xy_t, z_t, gt.depth(gt_t), seq.fov_mask, cfg.rel_threshold, cfg.neighbour_threshold
     )
-    gt_clip = scale_points(xy_t[keep], sx, sy)
-    err = np.linalg.norm(corr[has_depth][keep][:, 2:].astype(np.float64) - gt_clip, axis=1)
-    return err, int(len(corr) - len(err))
+    front = (z_t > 0) & np.all(np.isfinite(xy_t), axis=1)
+    gt_clip = scale_points(xy_t[front], sx, sy)
+    err[idx[front]] = np.linalg.norm(corr[idx[front], 2:].astype(np.float64) - gt_clip, axis=1)
+    status[idx[front]] = np.where(visible[front], GT_VISIBLE, GT_HIDDEN)
+    return err, status
+
+
+def scored_stats(err: np.ndarray, status: np.ndarray, prefix: str = "err_") -> dict[str, Any]:
+    """The audit's figures of a set of labels: errors of every scored label, by visibility, counts.
+
+    ``err_*`` cover every scored label (visible and hidden ground truth); ``err_visible_*`` and
+    ``err_hidden_*`` split them. ``labels`` counts every label, ``unscorable`` those with no
+    ground truth, and ``within_3px_of_all`` is the share of *all* labels (unscorable ones counted
+    as misses) within 3 px: a lower bound that no exclusion can flatter.
+    """
+    scored = status != GT_UNSCORABLE
+    out: dict[str, Any] = {f"{prefix}{k}": v for k, v in error_stats(err[scored]).items()}
+    for name, code in (("visible", GT_VISIBLE), ("hidden", GT_HIDDEN)):
+        st = error_stats(err[status == code])
+        out.update({f"{prefix}{name}_{k}": st[k] for k in ("n", "median", "within_3px")})
+    n = int(len(status))
+    out["labels"] = n
+    out["unscorable"] = int(np.sum(~scored))
+    out["gt_hidden"] = float(np.mean(status == GT_HIDDEN)) if n else 0.0
+    out["within_3px_of_all"] = float(np.sum(err[scored] <= 3.0) / n) if n else None
+    return out
+
+
+def gap_table(gaps: np.ndarray, err: np.ndarray, status: np.ndarray, pair_gaps: np.ndarray) -> list[dict[str, Any]]:
+    """:func:`scored_stats` per gap bin (``GAP_BINS``, clip frame indices), with labels per pair."""
+    rows = []
+    for lo, hi in GAP_BINS:
+        sel = (gaps >= lo) & (gaps <= (hi if hi is not None else np.iinfo(np.int64).max))
+        npairs = int(np.sum((pair_gaps >= lo) & (pair_gaps <= (hi if hi is not None else np.iinfo(np.int64).max))))
+        if npairs == 0:
+            continue
+        st = scored_stats(err[sel], status[sel])
+        rows.append({"gap": f"{lo}-{hi}" if hi is not None else f">={lo}", "pairs": npairs,
+                     "labels_per_pair": float(np.sum(sel) / npairs), **st})
+    return rows
 
 
 def coverage(corr: np.ndarray, fov: np.ndarray, radius: float) -> float:
@@ -362,9 +415,8 @@ def audit_dataset(
     """Score a dataset's labels against ground truth (or, without it, report density and coverage)."""
     gts = {Path(p).resolve(): GroundTruth(_open_gt(Path(p), cfg.gt_format)) for p in (ground_truth or [])}
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0]))
-    rows, all_err = [], []
+    rows, all_err, all_status, all_gap, all_pair_gap = [], [], [], [], []
     sq_sum, n_cams = 0.0, 0
-    hidden_total, labels_total = 0, 0
     clips = list(iter_clips(dataset))
     if not clips:
         raise InputError(f"{dataset} holds no clips")
@@ -407,22 +459,23 @@ def audit_dataset(
                     w0,
                     h0,
                 )
-            errs, per_pair_median, hidden = [], [], 0
+            errs, stats, gaps, per_pair_median = [], [], [], []
             for p in sel:
                 s, t = (int(v) for v in clip.pairs[p])
-                e, h = pair_errors(clip.corr_of(p), gt, int(gidx[s]), int(gidx[t]), sx, sy, cfg)
+                e, st = pair_errors(clip.corr_of(p), gt, int(gidx[s]), int(gidx[t]), sx, sy, cfg)
                 errs.append(e)
-                hidden += h
-                if len(e):
-                    per_pair_median.append(float(np.median(e)))
+                stats.append(st)
+                gaps.append(np.full(len(e), int(clip.frame_ids[t]) - int(clip.frame_ids[s]), np.int64))
+                if np.any(st != GT_UNSCORABLE):
+                    per_pair_median.append(float(np.median(e[st != GT_UNSCORABLE])))
             err = np.concatenate(errs) if errs else np.zeros(0)
-            n_lab = int(sum(dens))
-            row.update({f"err_{k}": v for k, v in error_stats(err).items()})
-            row["gt_hidden"] = hidden / n_lab if n_lab else 0.0
+            status = np.concatenate(stats) if stats else np.zeros(0, np.int8)
+            row.update(scored_stats(err, status))
             row["pair_median_of_medians"] = float(np.median(per_pair_median)) if per_pair_median else None
-            hidden_total += hidden
-            labels_total += n_lab
             all_err.append(err)
+            all_status.append(status)
+            all_gap.append(np.concatenate(gaps) if gaps else np.zeros(0, np.int64))
+            all_pair_gap.append(np.abs(np.diff(clip.frame_ids[clip.pairs[sel]], axis=1)[:, 0]))
             if clip.cam_from_world is not None and len(clip.frame_ids) >= 3:
                 al = align_trajectory(clip.cam_from_world, gt.seq.cam_from_world[gidx])
                 if clip.K is not None:
@@ -445,7 +498,9 @@ def audit_dataset(
                 sq_sum += al.get("residuals_sq_sum", 0.0)
                 n_cams += al["frames"]
         rows.append(row)
-    errors = np.concatenate(all_err) if all_err else np.zeros(0)
+    err_all = np.concatenate(all_err) if all_err else np.zeros(0)
+    status_all = np.concatenate(all_status) if all_status else np.zeros(0, np.int8)
+    errors = err_all[status_all != GT_UNSCORABLE]
     overall: dict[str, Any] = {
         "clips": len(rows),
         "pairs": int(sum(r["pairs"] for r in rows)),
@@ -459,8 +514,11 @@ def audit_dataset(
         ),
     }
     if gts:
-        overall.update({f"err_{k}": v for k, v in error_stats(errors).items()})
-        overall["gt_hidden"] = hidden_total / labels_total if labels_total else 0.0
+        overall.update(scored_stats(err_all, status_all))
+        overall["by_gap"] = gap_table(
+            np.concatenate(all_gap) if all_gap else np.zeros(0, np.int64), err_all, status_all,
+            np.concatenate(all_pair_gap) if all_pair_gap else np.zeros(0, np.int64),
+        )
         overall["ate_rmse"] = float(np.sqrt(sq_sum / n_cams)) if n_cams else None
         rots = [r["rot_err_deg"] for r in rows if r.get("rot_err_deg") is not None]
         overall["rot_err_deg"] = float(np.median(rots)) if rots else None
@@ -495,7 +553,10 @@ TABLE_COLUMNS = [
     "err_within_1px",
     "err_within_3px",
     "err_within_5px",
+    "labels",
+    "unscorable",
     "gt_hidden",
+    "within_3px_of_all",
     "scale",
     "ate_rmse",
     "rot_err_deg",
@@ -512,6 +573,16 @@ def table_rows(summary: dict[str, Any]) -> tuple[list[dict[str, Any]], list[str]
     )
     cols = [c for c in TABLE_COLUMNS if any(r.get(c) not in ("-", "", None) for r in rows)]
     return rows, cols
+
+
+GAP_COLUMNS = ["gap", "pairs", "labels_per_pair", "err_n", "err_median", "err_p95", "err_within_1px",
+               "err_within_3px", "unscorable", "gt_hidden", "within_3px_of_all"]
+
+
+def gap_rows(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """The overall figures by gap (empty without ground truth), for a text table."""
+    return [{k: ("-" if r.get(k) is None else r.get(k)) for k in GAP_COLUMNS}
+            for r in summary["overall"].get("by_gap", [])]
 
 
 def write_plots(errors: np.ndarray, out_dir: str | Path, title: str = "label error") -> list[Path]:
