@@ -23,6 +23,9 @@ RayAddress = Annotated[str | None, _Opt("--ray-address", help="Join this Ray clu
 Domain = Annotated[str | None, _Opt("--domain", help="Domain name stored with the clips.")]
 Seed = Annotated[int | None, _Opt("--seed", help="Seed of every random choice.")]
 Device = Annotated[str | None, _Opt("--device", help="auto, cpu or cuda (dense matchers).")]
+FovDeg = Annotated[str | None, _Opt("--fov-deg", help="Plausible field of view MIN:MAX in degrees across "
+                                    "the FOV mask's width (60:170); a camera outside it is re-mapped.")]
+Mask = Annotated[Path | None, _Opt("--mask", help="A known FOV mask (PNG, white inside) for every clip.")]
 Config = Annotated[Path | None, _Opt("--config", help="TOML recipe with a [build_sfm] table.")]
 
 
@@ -41,6 +44,8 @@ def register(app: typer.Typer) -> None:
         domain: Domain = None,
         seed: Seed = None,
         device: Device = None,
+        fov_deg: FovDeg = None,
+        mask: Mask = None,
         config: Config = None,
         json_out: JsonOut = False,
         verbose: Verbose = False,
@@ -57,6 +62,7 @@ def register(app: typer.Typer) -> None:
             from endomix.executors import ExecutorConfig
             from endomix.labels.sfm.build import build_sfm
             from endomix.labels.sfm.config import SfmConfig
+            from endomix.labels.sfm.intrinsics import parse_fov_range
 
             if executor not in ("local", "ray"):
                 raise InputError(f"--executor must be local or ray, got {executor!r}")
@@ -66,6 +72,8 @@ def register(app: typer.Typer) -> None:
             cfg = load_config(SfmConfig, config, {
                 "matcher": matcher, "weights": weights, "max_gap": max_gap, "camera": camera,
                 "domain": domain, "seed": seed, "device": device,
+                "fov_deg": parse_fov_range(fov_deg) if fov_deg is not None else None,
+                "mask": str(mask.resolve()) if mask is not None else None,
             }, section=section)
             ex = ExecutorConfig(kind=executor, workers=max(1, workers),  # type: ignore[arg-type]
                                 ray_address=ray_address)
@@ -74,6 +82,7 @@ def register(app: typer.Typer) -> None:
                      "failed": len(s["failures"])} for s in man["shards"]]
             if json_out:
                 emit_json({"out": str(out), "totals": man["totals"], "failures": man["failures"],
+                           "intrinsics": man.get("intrinsics", {}),
                            "shards": rows})
                 return
             typer.echo(table(rows))
@@ -82,5 +91,8 @@ def register(app: typer.Typer) -> None:
                        f"{t['correspondences']} correspondences; {len(man['failures'])} clip(s) failed")
             for f in man["failures"]:
                 typer.echo(f"  failed {f['unit']}: {f['reason']}")
+            for cid, cam in sorted(man.get("intrinsics", {}).items()):
+                if cam["reasons"]:
+                    typer.echo(f"  camera of {cid}: {cam['status']}: {'; '.join(cam['reasons'])}")
 
         run(body, verbose, quiet)

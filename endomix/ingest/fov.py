@@ -275,3 +275,26 @@ def _overlays(
     keep[0] = False
     overlay = keep[labels] & grown
     return cv2.dilate(overlay.astype(np.uint8), _kernel(r)).astype(bool) & base
+
+
+def read_mask(path: str, width: int, height: int) -> np.ndarray:
+    """A known FOV mask (an image, white = inside) at ``width`` x ``height``, bool.
+
+    A mask of another size with the same aspect ratio (within 1%) is resized (nearest neighbour), so
+    the mask of the original video serves clips cut at a smaller size. Raises InputError otherwise.
+    """
+    from endomix.errors import InputError
+
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise InputError(f"--mask {path}: cannot read it as an image; pass a PNG, white inside the view")
+    mh, mw = m.shape
+    if (mw, mh) != (width, height):
+        if abs(mw / mh - width / height) > 0.01 * width / height:
+            raise InputError(f"--mask {path} is {mw}x{mh} but the frames are {width}x{height} "
+                             "(another aspect ratio); pass the mask of this video")
+        m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
+    out = m > 127
+    if not out.any():
+        raise InputError(f"--mask {path} is all black (nothing inside the view); white marks the view")
+    return out

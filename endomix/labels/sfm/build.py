@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +22,9 @@ from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
 from endomix.geometry import erode_mask
-from endomix.labels.sfm.colmap import SparseModel, parse_camera, reconstruct
+from endomix.labels.sfm.colmap import CameraSpec, SparseModel, parse_camera, reconstruct
 from endomix.labels.sfm.config import SfmConfig
+from endomix.labels.sfm.intrinsics import FocalPrior, IntrinsicsLimits, check_intrinsics, focal_prior
 from endomix.labels.sfm.labels import LabelResult, label_model
 from endomix.labels.sfm.matchers import make_matcher, match_clip
 from endomix.labels.sfm.pairs import sfm_pairs
@@ -73,10 +74,16 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         raise InputError(f"clip {clip.clip_id} has {len(frames)} frames; SfM needs at least "
                          f"{cfg.min_registered}")
     h, w = frames[0].shape[:2]
-    mask = clip.fov_mask()
+    if cfg.mask is not None:
+        from endomix.ingest.fov import read_mask
+
+        mask = read_mask(cfg.mask, w, h)
+    else:
+        mask = clip.fov_mask()
     if mask.shape != (h, w):
         raise InputError(f"clip {clip.clip_id}: fov_mask.png is {mask.shape[::-1]}, frames are {w}x{h}")
     camera = parse_camera(cfg.camera, w, h)
+    prior = focal_prior(mask, cfg.fov_deg)
     pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap)
     matcher = make_matcher(cfg, _device(cfg))
     t1 = time.perf_counter()
@@ -84,9 +91,10 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     t2 = time.perf_counter()
     log.info("%s: %d pairs, %d matches", clip.clip_id, len(pairs), graph.num_matches)
     model = reconstruct(graph, np.arange(len(frames)), w, h, camera, cfg, seed, export_dir)
+    need = max(cfg.min_registered, int(np.ceil(cfg.min_registered_ratio * len(frames))))
+    model, intrinsics = trust_intrinsics(model, graph, camera, prior, cfg, seed, need, export_dir)
     t3 = time.perf_counter()
     n_reg = len(model.frame_ids)
-    need = max(cfg.min_registered, int(np.ceil(cfg.min_registered_ratio * len(frames))))
     if n_reg < need:
         raise InputError(f"SfM registered {n_reg} of {len(frames)} frames (need {need}: min_registered "
                          f"{cfg.min_registered}, min_registered_ratio {cfg.min_registered_ratio})")
@@ -107,6 +115,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "init_focal_factor": model.init_focal_factor,
         "sfm_pairs": int(len(pairs)),
         "seed_matches": graph.num_matches,
+        "intrinsics": intrinsics,
         **labels.stats,
     }
     provenance = {
@@ -117,7 +126,9 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "matcher": cfg.matcher,
         "camera": {"spec": cfg.camera, "model": model.camera_model,
                    "colmap_params": model.camera_params.tolist(), "dist": model.dist.tolist(),
-                   "fixed": camera.fixed},
+                   "fixed": camera.fixed or intrinsics["status"] == "fixed_at_prior",
+                   "model_used": model.camera_model,
+                   "status": intrinsics["status"], "mask": cfg.mask},
         "options": to_dict(cfg),
         "seed": int(seed),
     }
@@ -138,6 +149,65 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         quality=quality,
     )
     return ClipResult(rec, model, labels, seconds)
+
+
+def trust_intrinsics(model: SparseModel, graph: Any, camera: CameraSpec, prior: FocalPrior, cfg: SfmConfig,
+                     seed: int, need: int, export_dir: str | Path | None) -> tuple[SparseModel, dict[str, Any]]:
+    """Check a self-calibrated camera against the prior; never keep an implausible one silently.
+
+    Returns the model to label and the record stored as ``quality["intrinsics"]``: ``status`` is
+    ``given`` (``--camera`` known intrinsics), ``self_calibrated`` (within the prior),
+    ``remapped_pinhole`` (out of range; re-mapped with a SIMPLE_PINHOLE camera, focal refined from the
+    prior's middle field of view, and that one is plausible), ``fixed_at_prior`` (re-mapped with
+    PINHOLE intrinsics fixed at that focal and the image centre) or ``suspect`` (out of range and
+    kept: ``intrinsics_policy = "flag"``, or no re-mapping worked); ``reasons`` says what was out of
+    range and why each re-mapping was not kept.
+    """
+    w, h = model.width, model.height
+    info: dict[str, Any] = {"prior": prior.to_dict(), "policy": cfg.intrinsics_policy, "reasons": [],
+                            "suspect": False}
+    info["focal"] = float(model.K[0, 0])
+    if camera.fixed:
+        return model, {**info, "status": "given"}
+    limits = IntrinsicsLimits(cfg.max_aspect_dev, cfg.max_principal_offset, cfg.max_distortion,
+                              cfg.max_pincushion)
+    reasons = check_intrinsics(model.K, model.camera_model, model.dist, w, h, prior, limits)
+    if not reasons:
+        return model, {**info, "status": "self_calibrated"}
+    first = {"model": model.camera_model, "K": model.K.tolist(), "dist": model.dist.tolist(),
+             "registered_frames": int(len(model.frame_ids))}
+    info.update(reasons=reasons, self_calibrated=first)
+    log.warning("implausible self-calibration (%s)", "; ".join(reasons))
+    if cfg.intrinsics_policy == "flag":
+        return model, {**info, "status": "suspect", "suspect": True}
+    # First a SIMPLE_PINHOLE camera (one focal, square pixels, no distortion to trade against the
+    # focal) self-calibrated from the prior's middle focal; if that is implausible too, PINHOLE fixed
+    # at that focal.
+    fc = prior.f_centre
+    K0 = np.array([[fc, 0.0, (w - 1) / 2.0], [0.0, fc, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    ids = np.arange(len(graph.keypoints))
+    tries = [("remapped_pinhole", CameraSpec("SIMPLE_PINHOLE"),
+              replace(cfg, init_focal_factor=fc / max(w, h), retry_focal_factors=())),
+             ("fixed_at_prior", CameraSpec("PINHOLE", K0), cfg)]
+    for status, spec, c in tries:
+        # the COLMAP export is replaced only by a re-mapping that is kept
+        exp = None if export_dir is None else Path(export_dir).with_name(Path(export_dir).name + f".{status}")
+        try:
+            m = reconstruct(graph, ids, w, h, spec, c, seed, exp)
+            again = [] if spec.fixed else check_intrinsics(m.K, m.camera_model, m.dist, w, h, prior, limits)
+            if len(m.frame_ids) < need:
+                again = [f"registered {len(m.frame_ids)} frames (need {need})"]
+        except InputError as exc:
+            again = [str(exc)]
+        if not again:
+            if exp is not None:
+                shutil.rmtree(export_dir, ignore_errors=True)
+                exp.rename(export_dir)
+            return m, {**info, "status": status, "focal": float(m.K[0, 0])}
+        if exp is not None:
+            shutil.rmtree(exp, ignore_errors=True)
+        info["reasons"].append(f"{status}: " + "; ".join(again))
+    return model, {**info, "status": "suspect", "suspect": True}
 
 
 def produce_sfm(unit: dict[str, Any], rng: np.random.Generator, config: ProducerConfig) -> list[ClipRecord]:
@@ -187,4 +257,33 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     spec = BuildSpec(command="build-sfm", config=to_dict(cfg), seed=cfg.seed, units_per_shard=1,
                      encoding="png")
     colmap_dir = str((out / COLMAP_DIR).resolve()) if cfg.export_colmap else None
-    return build_dataset(out, units, produce_sfm, ProducerConfig(cfg, colmap_dir), spec, ex)
+    man = build_dataset(out, units, produce_sfm, ProducerConfig(cfg, colmap_dir), spec, ex)
+    return record_intrinsics(out, man)
+
+
+def record_intrinsics(out: Path, man: dict[str, Any]) -> dict[str, Any]:
+    """Add each clip's camera and its trust (``quality["intrinsics"]``) to the manifest.
+
+    ``manifest["intrinsics"][clip_id]`` holds status, suspect, focal (px) and reasons;
+    ``manifest["suspect_clips"]`` lists the clips whose camera is not trusted.
+    """
+    import json
+
+    from endomix.shards.format import MANIFEST_NAME
+    from endomix.shards.reader import open_shard
+
+    cams: dict[str, Any] = {}
+    for s in man["shards"]:
+        with open_shard(out / s["file"]) as f:
+            for cid in f["clips"]:
+                g = f["clips"][cid]
+                intr = json.loads(g.attrs.get("quality", "{}")).get("intrinsics")
+                if intr is None:
+                    continue
+                cams[cid] = {"status": intr["status"], "suspect": bool(intr["suspect"]),
+                             "focal": float(g["K"][0][0, 0]) if "K" in g else None, "reasons": intr["reasons"]}
+    man = {**man, "intrinsics": cams, "suspect_clips": sorted(c for c, v in cams.items() if v["suspect"])}
+    tmp = out / (MANIFEST_NAME + ".tmp")
+    tmp.write_text(json.dumps(man, indent=2, sort_keys=True))
+    tmp.replace(out / MANIFEST_NAME)
+    return man

@@ -9,6 +9,7 @@ convention plus the distortion parameters of the camera model.
 
 from __future__ import annotations
 
+import json
 import logging
 import tempfile
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ class CameraSpec:
 
     model: str
     K: np.ndarray | None = None  # our convention; when set the intrinsics are held fixed
+    dist: np.ndarray | None = None  # a fixed camera's distortion (the model's extra parameters)
 
     @property
     def fixed(self) -> bool:
@@ -36,25 +38,53 @@ class CameraSpec:
         return self.K is not None
 
 
+DIST_PARAMS = {"PINHOLE": 0, "SIMPLE_RADIAL": 1, "OPENCV": 4}
+
+
 def parse_camera(camera: str, width: int, height: int) -> CameraSpec:
-    """``SIMPLE_RADIAL`` / ``PINHOLE`` / ``OPENCV``, or a K.txt (3x3, at the clip's size) held fixed."""
+    """``SIMPLE_RADIAL`` / ``PINHOLE`` / ``OPENCV``, or known intrinsics held fixed: a K.txt (3x3, at
+    the clip's size, no distortion) or a camera.json ``{"model": M, "K": 3x3, "dist": [...]}`` with M
+    one of those models and its distortion (SIMPLE_RADIAL: [k], fx = fy; OPENCV: [k1, k2, p1, p2]).
+    K is in our convention (pixel centres at integers); the +0.5 is added here only."""
     if camera in CAMERA_MODELS:
         return CameraSpec(camera)
     p = Path(camera).expanduser()
     if not p.is_file():
         raise InputError(f"--camera {camera}: not a camera model ({', '.join(CAMERA_MODELS)}) and no such "
-                         "file; pass a model name or a K.txt with a 3x3 intrinsics matrix")
+                         "file; pass a model name, a K.txt with a 3x3 intrinsics matrix or a camera.json")
+    model, dist = "PINHOLE", np.zeros(0)
     try:
-        K = np.load(p) if p.suffix == ".npy" else np.loadtxt(p)
-        K = np.asarray(K, np.float64).reshape(3, 3)
-    except (ValueError, OSError):
-        raise InputError(f"--camera {p}: could not read a 3x3 matrix (9 numbers, row-major)") from None
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+        if p.suffix == ".json":
+            spec = json.loads(p.read_text())
+            model = str(spec.get("model", "PINHOLE"))
+            K = np.asarray(spec["K"], np.float64).reshape(3, 3)
+            dist = np.asarray(spec.get("dist", []), np.float64).reshape(-1)
+        else:
+            K = np.load(p) if p.suffix == ".npy" else np.loadtxt(p)
+            K = np.asarray(K, np.float64).reshape(3, 3)
+    except (ValueError, OSError, KeyError, TypeError):
+        raise InputError(f"--camera {p}: could not read a 3x3 matrix (9 numbers, row-major; in a .json: "
+                         '{"model": ..., "K": [[...], [...], [...]], "dist": [...]})') from None
+    if model not in DIST_PARAMS or len(dist) != DIST_PARAMS[model]:
+        raise InputError(f"--camera {p}: model {model!r} with {len(dist)} distortion values; use PINHOLE (0), "
+                         "SIMPLE_RADIAL (1: k) or OPENCV (4: k1 k2 p1 p2)")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or not np.all(np.isfinite(dist)):
         raise InputError(f"--camera {p}: not an intrinsics matrix (need fx, fy > 0 and last row 0 0 1)")
+    if model == "SIMPLE_RADIAL" and not np.isclose(K[0, 0], K[1, 1]):
+        raise InputError(f"--camera {p}: SIMPLE_RADIAL has one focal length but fx != fy; use OPENCV")
     if not (-0.5 <= K[0, 2] <= width - 0.5 and -0.5 <= K[1, 2] <= height - 0.5):
         raise InputError(f"--camera {p}: principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is outside the "
                          f"{width}x{height} clip; K must be given at the clip's size")
-    return CameraSpec("PINHOLE", K)
+    return CameraSpec(model, K, dist)
+
+
+def colmap_params(model: str, K: np.ndarray, dist: np.ndarray) -> list[float]:
+    """COLMAP's parameter vector of a camera in our convention (principal point moved by +0.5)."""
+    cx, cy = float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5
+    d = [float(v) for v in np.asarray(dist, np.float64).reshape(-1)]
+    if model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
+        return [float(K[0, 0]), cx, cy, *d]
+    return [float(K[0, 0]), float(K[1, 1]), cx, cy, *d]
 
 
 @dataclass
@@ -104,8 +134,8 @@ def _camera(spec: CameraSpec, width: int, height: int, focal_factor: float):
 
     if spec.fixed:
         K = spec.K
-        cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", float(K[0, 0]), width, height)
-        cam.params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+        cam = pycolmap.Camera.create_from_model_name(1, spec.model, float(K[0, 0]), width, height)
+        cam.params = colmap_params(spec.model, K, spec.dist if spec.dist is not None else np.zeros(0))
         cam.has_prior_focal_length = True
         return cam
     f = focal_factor * max(width, height)

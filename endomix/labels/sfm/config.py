@@ -22,7 +22,7 @@ class SfmConfig:
     # what to run
     matcher: Literal["loftr", "sift", "endomatcher"] = "loftr"
     weights: str | None = None            # LoFTR / EndoMatcher checkpoint
-    camera: str = "SIMPLE_RADIAL"         # a COLMAP model name, or a K.txt file of fixed intrinsics
+    camera: str = "SIMPLE_RADIAL"         # a COLMAP model name, a K.txt, or a camera.json (K + distortion)
     domain: str = "endoscopy"
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -83,6 +83,16 @@ class SfmConfig:
     affine_check_px: float = 1.5
     min_corr_per_pair: int = 50
     max_corr_per_pair: int = 0            # 0 = keep all
+    # intrinsics you can trust (docs/sfm.md, "Intrinsics"): a self-calibrated camera whose focal
+    # leaves this field of view (degrees, across the FOV mask's width), or whose aspect, principal
+    # point or distortion leave these limits, is re-mapped ("remap") or kept and flagged ("flag")
+    fov_deg: tuple[float, float] = (60.0, 170.0)
+    intrinsics_policy: Literal["remap", "flag"] = "remap"
+    max_aspect_dev: float = 0.1           # |fy / fx - 1|
+    max_principal_offset: float = 0.1     # share of the image size from its centre
+    max_distortion: float = 0.5           # the FOV rim moved by this share of its radius ...
+    max_pincushion: float = 0.1           # ... or outwards by this share (endoscopes are barrel)
+    mask: str | None = None               # a known FOV mask (image) used for every clip
 
     def validate(self) -> None:
         """Reject values that cannot work, with what to do."""
@@ -110,6 +120,13 @@ class SfmConfig:
             raise InputError(f"init_focal_factor must be > 0, got {self.init_focal_factor}")
         if self.min_registered < 2:
             raise InputError(f"min_registered must be >= 2, got {self.min_registered}")
-        if self.camera not in CAMERA_MODELS and not self.camera.endswith((".txt", ".npy")):
-            raise InputError(f"--camera must be one of {', '.join(CAMERA_MODELS)} or a K.txt file of fixed "
-                             f"intrinsics, got {self.camera!r}")
+        from endomix.labels.sfm.intrinsics import parse_fov_range
+
+        parse_fov_range(self.fov_deg)
+        if self.intrinsics_policy not in ("remap", "flag"):
+            raise InputError(f"intrinsics_policy must be remap or flag, got {self.intrinsics_policy!r}")
+        if min(self.max_aspect_dev, self.max_principal_offset, self.max_distortion, self.max_pincushion) <= 0:
+            raise InputError("max_aspect_dev, max_principal_offset, max_distortion, max_pincushion must be > 0")
+        if self.camera not in CAMERA_MODELS and not self.camera.endswith((".txt", ".npy", ".json")):
+            raise InputError(f"--camera must be one of {', '.join(CAMERA_MODELS)}, a K.txt file of fixed "
+                             f"intrinsics or a camera.json (K and distortion), got {self.camera!r}")
