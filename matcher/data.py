@@ -80,6 +80,11 @@ class DataConfig:
     val_corr_per_pair: int = 50  # more points per validation pair: a steadier PCK; 0 = corr_per_pair
     workers: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    # per-label quality gates (SfM labels that store corr_quality, docs/format.md; 0 = off; labels
+    # without quality, e.g. synthetic or depth, are exact and always kept)
+    min_track_length: int = 0
+    min_tri_angle_deg: float = 0.0
+    max_point_error_px: float = 0.0
 
     def validate(self) -> None:
         if self.size < 0 or (self.size and self.size < 16):
@@ -90,6 +95,23 @@ class DataConfig:
             )
         if self.workers < 0:
             raise InputError("config key 'data.workers' must be >= 0")
+        if self.min_track_length < 0 or self.min_tri_angle_deg < 0 or self.max_point_error_px < 0:
+            raise InputError("config keys 'data.min_track_length', 'data.min_tri_angle_deg' and "
+                             "'data.max_point_error_px' must be >= 0 (0 = off)")
+
+
+def quality_keep(quality: dict[str, np.ndarray] | None, n: int, cfg: DataConfig | None) -> np.ndarray:
+    """(n,) bool: the labels of a pair that pass ``cfg``'s quality gates (all without quality or gates)."""
+    keep = np.ones(n, bool)
+    if quality is None or cfg is None:
+        return keep
+    if cfg.min_track_length:
+        keep &= quality["track_length"] >= cfg.min_track_length
+    if cfg.min_tri_angle_deg:
+        keep &= quality["tri_angle_deg"] >= cfg.min_tri_angle_deg
+    if cfg.max_point_error_px:
+        keep &= quality["point_error_px"] <= cfg.max_point_error_px
+    return keep
 
 
 def item_rng(seed: int, epoch: int, index: int, draw: int = 0) -> np.random.Generator:
@@ -318,7 +340,9 @@ class PairDataset(Dataset):
     sampler's keys) and returns a dict: ``image_s``, ``image_t`` (3,S,S) float32 in [0, 1];
     ``mask_s``, ``mask_t`` (S,S) bool; ``pts_s``, ``pts_t`` (K,2) float32 pixels at the model
     resolution; ``valid`` (K,) bool; ``domain`` (int index into ``domain_names``); ``domain_name``;
-    ``index`` (the pair index in ``shards``).
+    ``index`` (the pair index in ``shards``). ``label_filter`` (a :class:`DataConfig`) drops SfM
+    labels that fail its quality gates (``min_track_length``, ``min_tri_angle_deg``,
+    ``max_point_error_px``) before any are sampled.
     """
 
     def __init__(
@@ -330,8 +354,10 @@ class PairDataset(Dataset):
         seed: int = 0,
         indices: Sequence[int] | None = None,
         domain_names: Sequence[str] | None = None,
+        label_filter: DataConfig | None = None,
     ):
         self.shards = shards
+        self.label_filter = label_filter
         self.size = int(size)
         self.k = int(corr_per_pair)
         self.augment = augment
@@ -366,6 +392,7 @@ class PairDataset(Dataset):
         img_s, mask_s, sxs, sys_ = resize_pair_arrays(sample.image_s, sample.mask_s, s)
         img_t, mask_t, sxt, syt = resize_pair_arrays(sample.image_t, sample.mask_t, s)
         corr = np.asarray(sample.corr, dtype=np.float64).reshape(-1, 4)
+        corr = corr[quality_keep(getattr(sample, "quality", None), len(corr), self.label_filter)]
         ps = scale_points(corr[:, :2], sxs, sys_)
         pt = scale_points(corr[:, 2:], sxt, syt)
         keep = _inside(ps, mask_s) & _inside(pt, mask_t)

@@ -321,7 +321,7 @@ def build_stage_data(
         raise InputError(f"stage '{stage.name}': every pair went to validation; lower val_fraction")
     names = sorted(set(shards.domains) | set(val_shards.domains))
     size, k = cfg.input_size, cfg.data.corr_per_pair
-    train = PairDataset(shards, size, k, cfg.data.augment, cfg.seed, train_idx, names)
+    train = PairDataset(shards, size, k, cfg.data.augment, cfg.seed, train_idx, names, cfg.data)
     steps = math.ceil(len(train_idx) / stage.batch_size)
     if stage.max_steps_per_epoch:
         steps = min(steps, stage.max_steps_per_epoch)
@@ -346,7 +346,7 @@ def build_stage_data(
         if stage.val_max_pairs and len(val_idx) > stage.val_max_pairs:
             val_idx = val_idx[np.linspace(0, len(val_idx) - 1, stage.val_max_pairs).round().astype(np.int64)]
         # Seed 0, not the run's: the validation points are the same for every --seed.
-        val = PairDataset(val_shards, size, cfg.data.val_corr_per_pair or k, None, 0, val_idx, names)
+        val = PairDataset(val_shards, size, cfg.data.val_corr_per_pair or k, None, 0, val_idx, names, cfg.data)
         per_rank = max(1, stage.batch_size // ctx.world_size)
         val_loader = _loader(
             val, ShardedSequentialSampler(len(val), per_rank, ctx.rank, ctx.world_size), cfg.data.workers, ctx

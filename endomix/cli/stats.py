@@ -27,7 +27,14 @@ def register(app: typer.Typer) -> None:
         """
 
         def body() -> None:
-            from endomix.report.stats import COLUMNS, dataset_stats, stats_rows, write_plots
+            from endomix.report.stats import (
+                COLUMNS,
+                QUALITY_COLUMNS,
+                dataset_stats,
+                quality_rows,
+                stats_rows,
+                write_plots,
+            )
 
             stats = dataset_stats(datasets)
             if plots is not None:
@@ -38,5 +45,9 @@ def register(app: typer.Typer) -> None:
                 typer.echo(markdown_table(stats_rows(stats), COLUMNS))
             else:
                 typer.echo(table(stats_rows(stats), COLUMNS))
+            if not json_out and quality_rows(stats):
+                typer.echo("\nlabel quality (SfM; track length, triangulation angle in degrees, point error in px):")
+                fmt = markdown_table if markdown else table
+                typer.echo(fmt(quality_rows(stats), QUALITY_COLUMNS))
 
         run(body, verbose, quiet)

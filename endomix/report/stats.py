@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET, QUALITY_FIELDS
 from endomix.shards.reader import load_manifest, open_shard
 
 COLUMNS = ["domain", "label_types", "seqs", "frames", "pairs", "corr_mean", "corr_median", "corr_min",
@@ -39,7 +40,7 @@ def _collect(datasets: list[str | Path]) -> dict[str, dict[str, Any]]:
                     g = f["clips"][name]
                     dom, lt = str(g.attrs["domain"]), str(g.attrs["label_type"])
                     e = doms.setdefault(dom, {"datasets": [], "label_types": set(), "clips": 0, "frames": 0,
-                                              "corr": [], "gaps": [], "bytes": 0.0})
+                                              "corr": [], "gaps": [], "bytes": 0.0, "quality": []})
                     if str(d) not in e["datasets"]:
                         e["datasets"].append(str(d))
                     e["label_types"].add(lt)
@@ -49,6 +50,8 @@ def _collect(datasets: list[str | Path]) -> dict[str, dict[str, Any]]:
                     frames_by_dom[dom] = frames_by_dom.get(dom, 0) + n
                     offs = g["corr_offsets"][()]
                     e["corr"].append(np.diff(offs).astype(np.int64))
+                    if "corr_quality" in g:
+                        e["quality"].append({k: g["corr_quality"][k][()] for k in QUALITY_FIELDS})
                     if lt != "synthetic":
                         pairs = g["pairs"][()]
                         fid = g["frame_ids"][()]
@@ -86,7 +89,54 @@ def _summary(e: dict[str, Any]) -> dict[str, Any]:
             "histogram": gap_hist,
         },
         "bytes": int(round(e["bytes"])),
+        "label_quality": quality_summary(e["quality"]),
     }
+
+
+def quality_summary(parts: list[dict[str, np.ndarray]]) -> dict[str, Any] | None:
+    """Distribution of the per-label quality (SfM labels): 5th/50th/95th percentiles and shares.
+
+    None when no clip of the domain stores ``corr_quality``.
+    """
+    if not parts:
+        return None
+    q = {k: np.concatenate([p[k] for p in parts]) for k in QUALITY_FIELDS}
+    n = len(q["observed"])
+    if n == 0:
+        return {"labels": 0}
+    out: dict[str, Any] = {"labels": int(n)}
+    for k in ("track_length", "tri_angle_deg", "point_error_px"):
+        v = q[k].astype(np.float64)
+        out[k] = {"p5": float(np.percentile(v, 5)), "median": float(np.median(v)),
+                  "p95": float(np.percentile(v, 95))}
+    obs = q["observed"]
+    out["observed_in_source"] = float(np.mean(obs & OBSERVED_SOURCE > 0))
+    out["observed_in_target"] = float(np.mean(obs & OBSERVED_TARGET > 0))
+    out["observed_in_both"] = float(np.mean(obs == OBSERVED_SOURCE | OBSERVED_TARGET))
+    return out
+
+
+QUALITY_COLUMNS = ["domain", "labels", "track_p5", "track_median", "tri_angle_p5", "tri_angle_median",
+                   "point_err_median", "point_err_p95", "observed_source", "observed_target"]
+
+
+def quality_rows(stats: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per domain that stores label quality, for a text table (empty if none does)."""
+    rows = []
+    for name, d in stats["domains"].items():
+        q = d.get("label_quality")
+        if not q or not q.get("labels"):
+            continue
+        rows.append({"domain": name, "labels": q["labels"],
+                     "track_p5": round(q["track_length"]["p5"], 1),
+                     "track_median": round(q["track_length"]["median"], 1),
+                     "tri_angle_p5": round(q["tri_angle_deg"]["p5"], 2),
+                     "tri_angle_median": round(q["tri_angle_deg"]["median"], 2),
+                     "point_err_median": round(q["point_error_px"]["median"], 3),
+                     "point_err_p95": round(q["point_error_px"]["p95"], 3),
+                     "observed_source": round(q["observed_in_source"], 3),
+                     "observed_target": round(q["observed_in_target"], 3)})
+    return rows
 
 
 def dataset_stats(datasets: list[str | Path] | str | Path) -> dict[str, Any]:

@@ -19,6 +19,12 @@ SCHEMA_VERSION = 1
 MANIFEST_SCHEMA = "endomix.dataset"
 MANIFEST_NAME = "manifest.json"
 LABEL_TYPES = ("sfm", "synthetic", "depth")
+# Per-correspondence quality (SfM labels; docs/format.md): one value per row of ``corr``, stored in
+# the clip's ``corr_quality`` group. ``observed``: bit 0 = the 3D point is observed (a keypoint of
+# its track) in the source frame, bit 1 = in the target frame; 0 = only projected into both.
+QUALITY_FIELDS: dict[str, type] = {"track_length": np.int32, "tri_angle_deg": np.float32,
+                                   "point_error_px": np.float32, "observed": np.uint8}
+OBSERVED_SOURCE, OBSERVED_TARGET = 1, 2
 FRAME_ENCODINGS = ("png", "jpeg", "raw")
 
 
@@ -45,6 +51,7 @@ class ClipRecord:
     source: str = ""
     provenance: dict[str, Any] = field(default_factory=dict)
     quality: dict[str, Any] = field(default_factory=dict)
+    corr_quality: list[dict[str, np.ndarray]] | None = None  # per pair, QUALITY_FIELDS arrays
 
     def validate(self) -> None:
         """Check shapes and types before anything is written."""
@@ -68,6 +75,13 @@ class ClipRecord:
         for c in self.correspondences:
             if c.ndim != 2 or c.shape[1] != 4 or not np.all(np.isfinite(c)):
                 raise InputError(f"clip {self.clip_id}: correspondences must be finite (M,4) arrays")
+        if self.corr_quality is not None:
+            if len(self.corr_quality) != len(pairs):
+                raise InputError(f"clip {self.clip_id}: {len(self.corr_quality)} quality sets for {len(pairs)} pairs")
+            for c, q in zip(self.correspondences, self.corr_quality, strict=True):
+                if set(q) != set(QUALITY_FIELDS) or any(len(v) != len(c) for v in q.values()):
+                    raise InputError(f"clip {self.clip_id}: corr_quality needs {sorted(QUALITY_FIELDS)}, "
+                                     "one value per correspondence")
 
 
 @dataclass
@@ -88,3 +102,4 @@ class PairSample:
     pose_s: np.ndarray | None = None
     pose_t: np.ndarray | None = None
     homography: np.ndarray | None = None
+    quality: dict[str, np.ndarray] | None = None  # QUALITY_FIELDS rows aligned with corr (SfM labels)

@@ -9,7 +9,7 @@ import numpy as np
 
 from endomix.errors import EndomixError
 from endomix.shards.builder import sha256_file
-from endomix.shards.format import LABEL_TYPES
+from endomix.shards.format import LABEL_TYPES, OBSERVED_SOURCE, OBSERVED_TARGET, QUALITY_FIELDS
 from endomix.shards.reader import load_manifest, open_shard
 
 _REQUIRED = {"frames", "fov_masks", "pairs", "corr_offsets", "corr", "frame_ids"}
@@ -75,6 +75,8 @@ def _check_clip(g, where: str, deep: bool) -> list[str]:
         return out
     if len(pairs) and (pairs.min() < 0 or pairs.max() >= n):
         out.append(f"{where}: pair frame index out of range")
+    if "corr_quality" in g:
+        out += _check_quality(g["corr_quality"], len(g["corr"]), where, deep)
     if deep and len(g["corr"]):
         c = g["corr"][()]
         h, w = int(g.attrs["height"]), int(g.attrs["width"])
@@ -84,4 +86,29 @@ def _check_clip(g, where: str, deep: bool) -> list[str]:
         bad = (c[:, [0, 2]] < lo) | (c[:, [0, 2]] > hi_x) | (c[:, [1, 3]] < lo) | (c[:, [1, 3]] > hi_y)
         if bad.any():
             out.append(f"{where}: {int(bad.any(axis=1).sum())} correspondences outside the image")
+    return out
+
+
+def _check_quality(q, n_corr: int, where: str, deep: bool) -> list[str]:
+    """The per-correspondence quality group: every field, one row per correspondence, in range."""
+    out = []
+    missing = set(QUALITY_FIELDS) - set(q.keys())
+    if missing:
+        return [f"{where}: corr_quality lacks {sorted(missing)}"]
+    for name, dtype in QUALITY_FIELDS.items():
+        if q[name].dtype != dtype:
+            out.append(f"{where}: corr_quality/{name} dtype {q[name].dtype}, expected {np.dtype(dtype)}")
+        if len(q[name]) != n_corr:
+            out.append(f"{where}: corr_quality/{name} has {len(q[name])} rows for {n_corr} correspondences")
+    if out or not deep or n_corr == 0:
+        return out
+    tl, ang, err, obs = (q[k][()] for k in ("track_length", "tri_angle_deg", "point_error_px", "observed"))
+    if tl.min() < 2:
+        out.append(f"{where}: corr_quality/track_length below 2 (a 3D point needs two observations)")
+    if not (np.all(np.isfinite(ang)) and ang.min() >= 0 and ang.max() <= 180):
+        out.append(f"{where}: corr_quality/tri_angle_deg outside [0, 180]")
+    if not (np.all(np.isfinite(err)) and err.min() >= 0):
+        out.append(f"{where}: corr_quality/point_error_px negative or not finite")
+    if obs.max() > OBSERVED_SOURCE | OBSERVED_TARGET:
+        out.append(f"{where}: corr_quality/observed has bits other than source (1) and target (2)")
     return out

@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.shards.format import FRAME_ENCODINGS, SCHEMA, SCHEMA_VERSION, ClipRecord
+from endomix.shards.format import FRAME_ENCODINGS, QUALITY_FIELDS, SCHEMA, SCHEMA_VERSION, ClipRecord
 
 _DS_KW: dict[str, Any] = {"track_times": False}
 
@@ -121,6 +121,11 @@ class ShardWriter:
         g.create_dataset("corr", data=corr.reshape(-1, 4), maxshape=(None, 4),
                          chunks=(max(1, min(len(corr), 65536)), 4), **_DS_KW)
         frame_ids = rec.frame_ids if rec.frame_ids is not None else np.arange(n)
+        if rec.corr_quality is not None:
+            qg = g.create_group("corr_quality")
+            for name, dtype in QUALITY_FIELDS.items():
+                vals = [np.asarray(q[name], dtype) for q in rec.corr_quality]
+                qg.create_dataset(name, data=np.concatenate(vals) if vals else np.zeros(0, dtype), **_DS_KW)
         g.create_dataset("frame_ids", data=np.asarray(frame_ids, dtype=np.int64), **_DS_KW)
         if rec.K is not None:
             K = np.asarray(rec.K, dtype=np.float64)

@@ -40,6 +40,7 @@ from endomix.geometry import inside_mask, project, transform
 from endomix.labels.sfm.colmap import SparseModel
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.pairs import label_pairs
+from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET
 
 
 def distort_normalized(u: np.ndarray, v: np.ndarray, model: str,
@@ -122,6 +123,43 @@ class LabelResult:
     correspondences: list[np.ndarray]
     stats: dict = field(default_factory=dict)
     point_ids: list[np.ndarray] = field(default_factory=list)  # the 3D point behind each correspondence
+    quality: list[dict[str, np.ndarray]] = field(default_factory=list)  # per pair (shards' corr_quality)
+
+
+def point_quality(model: SparseModel) -> dict[str, np.ndarray]:
+    """Per 3D point: track length, triangulation angle (degrees), COLMAP's mean reprojection error.
+
+    The triangulation angle is the largest angle between the rays from the observing cameras'
+    centres to the point (what COLMAP's ``filter_min_tri_angle`` tests): small for points seen only
+    over a short forward baseline, whose depth is poorly fixed.
+    """
+    n = len(model.points3D)
+    tl = np.diff(model.track_offsets).astype(np.int32)
+    R = model.cam_from_world[:, :3, :3]
+    centres = -np.einsum("nji,nj->ni", R, model.cam_from_world[:, :3, 3])
+    idx = np.searchsorted(model.frame_ids, model.track_frames)
+    rays = model.points3D[model.track_point] - centres[idx]
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+    ang = np.zeros(n)
+    o = model.track_offsets
+    # Elementwise products, not BLAS (u @ u.T): its rounding depends on the thread count, and the
+    # angle of two nearly parallel rays (arccos near 1) would change bytes between executors. The
+    # widest pair's angle is taken with atan2(|u x v|, u . v), exact for small angles too.
+    for p in range(n):
+        u = rays[o[p]:o[p + 1]]
+        if len(u) > 1:
+            dots = (u[:, None, :] * u[None, :, :]).sum(axis=2)
+            i, j = np.unravel_index(int(np.argmin(dots)), dots.shape)
+            ang[p] = np.degrees(np.arctan2(np.linalg.norm(np.cross(u[i], u[j])), dots[i, j]))
+    return {"track_length": tl, "tri_angle_deg": ang.astype(np.float32),
+            "point_error_px": np.asarray(model.point_errors, np.float32)}
+
+
+def observed_in(model: SparseModel, point_ids: np.ndarray, frame_id: int) -> np.ndarray:
+    """(N,) bool: point ``point_ids[i]`` has a keypoint in clip frame ``frame_id`` (not just a projection)."""
+    keys = model.track_point.astype(np.int64) * (int(model.frame_ids.max()) + 1) + model.track_frames
+    want = np.asarray(point_ids, np.int64) * (int(model.frame_ids.max()) + 1) + int(frame_id)
+    return np.isin(want, keys)
 
 
 def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: SfmConfig) -> FrameView:
@@ -207,6 +245,12 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: SfmConfig, seed: int,
         corrs.append(np.concatenate([va.xy[ids], vb.xy[ids]], axis=1).astype(np.float32))
         pairs.append((a, b))
         pids.append(ids)
+    pq = point_quality(model)
+    quality = []
+    for (a, b), ids in zip(pairs, pids, strict=True):
+        obs = (observed_in(model, ids, int(model.frame_ids[a])).astype(np.uint8) * OBSERVED_SOURCE
+               | observed_in(model, ids, int(model.frame_ids[b])).astype(np.uint8) * OBSERVED_TARGET)
+        quality.append({**{k: v[ids] for k, v in pq.items()}, "observed": obs})
     counts = [len(c) for c in corrs]
     stats = {
         "pairs_considered": int(len(cand_pairs)),
@@ -218,4 +262,4 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: SfmConfig, seed: int,
         "corr_per_pair_mean": float(np.mean(counts)) if counts else 0.0,
         "corr_per_pair_min": int(min(counts)) if counts else 0,
     }
-    return LabelResult(np.array(pairs, np.int32).reshape(-1, 2), corrs, stats, pids)
+    return LabelResult(np.array(pairs, np.int32).reshape(-1, 2), corrs, stats, pids, quality)

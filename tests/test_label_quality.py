@@ -1,0 +1,132 @@
+"""Per-label quality of SfM labels: computed from the model, stored in shards, verified, filtered, summarised."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from endomix.labels.sfm.colmap import SparseModel
+from endomix.labels.sfm.labels import observed_in, point_quality
+from endomix.report.stats import dataset_stats, quality_summary
+from endomix.shards.builder import BuildSpec, build_dataset
+from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET, ClipRecord
+from endomix.shards.reader import ShardDataset
+from endomix.shards.verify import _check_clip, verify_dataset
+from matcher.data import DataConfig, PairDataset, quality_keep
+
+
+def _pose(centre: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = -centre  # identity rotation: t = -R C
+    return T
+
+
+def _model() -> SparseModel:
+    """Three cameras on the x axis (0, 1, 2), looking along z; point 0 at (1, 0, 1/tan(45 deg)) seen
+    from cameras 0 and 2 (a 90 degree ray angle), point 1 at (0, 0, 10) seen from frames 0 and 1."""
+    cams = np.stack([_pose(np.array([x, 0.0, 0.0])) for x in (0.0, 1.0, 2.0)])
+    return SparseModel(
+        width=64, height=64, frame_ids=np.array([0, 4, 9]), cam_from_world=cams,
+        K=np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]]), camera_model="PINHOLE",
+        camera_params=np.zeros(4), dist=np.zeros(0), points3D=np.array([[1.0, 0, 1.0], [0, 0, 10.0]]),
+        point_errors=np.array([0.25, 0.5]), track_offsets=np.array([0, 2, 4]),
+        track_frames=np.array([0, 9, 0, 4]), track_xy=np.zeros((4, 2), np.float32),
+        mean_reprojection_error=0.4,
+    )
+
+
+def test_point_quality_and_observation_flags():
+    m = _model()
+    q = point_quality(m)
+    assert q["track_length"].tolist() == [2, 2]
+    assert abs(q["tri_angle_deg"][0] - 90.0) < 1e-4
+    assert abs(q["tri_angle_deg"][1] - np.degrees(np.arctan(1 / 10))) < 1e-4
+    assert q["point_error_px"].tolist() == [0.25, 0.5]
+    assert observed_in(m, np.array([0, 1]), 9).tolist() == [True, False]
+    assert observed_in(m, np.array([0, 1]), 4).tolist() == [False, True]
+    assert observed_in(m, np.array([1, 1, 0]), 0).tolist() == [True, True, True]
+
+
+def _quality(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {"track_length": rng.integers(2, 30, n).astype(np.int32),
+            "tri_angle_deg": rng.uniform(0, 20, n).astype(np.float32),
+            "point_error_px": rng.uniform(0, 2, n).astype(np.float32),
+            "observed": rng.integers(0, 4, n).astype(np.uint8)}
+
+
+def _dataset(tmp_path, rng, quality=True):
+    frames = [rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(3)]
+    corrs = [rng.uniform(2, 29, (n, 4)).astype(np.float32) for n in (40, 60)]
+    rec = ClipRecord(clip_id="c0", domain="sim", label_type="sfm", frames=frames,
+                     fov_masks=[np.ones((32, 32), bool)] * 3, pairs=np.array([[0, 1], [0, 2]], np.int32),
+                     correspondences=corrs, frame_ids=np.arange(3),
+                     corr_quality=[_quality(len(c), rng) for c in corrs] if quality else None)
+    out = tmp_path / ("q" if quality else "noq")
+    build_dataset(out, [{"id": "c0"}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
+    return out, rec
+
+
+def test_quality_is_stored_read_back_verified_and_summarised(tmp_path):
+    rng = np.random.default_rng(0)
+    ds, rec = _dataset(tmp_path, rng)
+    assert verify_dataset(ds) == []
+    sd = ShardDataset(ds)
+    for p in range(2):
+        s = sd.pair(p)
+        for k, v in rec.corr_quality[p].items():
+            np.testing.assert_array_equal(s.quality[k], v)
+    sd.close()
+    st = dataset_stats(ds)["domains"]["sim"]["label_quality"]
+    allq = {k: np.concatenate([q[k] for q in rec.corr_quality]) for k in rec.corr_quality[0]}
+    assert st["labels"] == 100 and st["track_length"]["median"] == float(np.median(allq["track_length"]))
+    assert abs(st["observed_in_source"] - np.mean(allq["observed"] & OBSERVED_SOURCE > 0)) < 1e-12
+    assert abs(st["observed_in_target"] - np.mean(allq["observed"] & OBSERVED_TARGET > 0)) < 1e-12
+    assert quality_summary([]) is None
+    # labels without quality (older shards, other label types) read back as None
+    ds0, _ = _dataset(tmp_path, rng, quality=False)
+    assert verify_dataset(ds0) == [] and ShardDataset(ds0).pair(0).quality is None
+    assert dataset_stats(ds0)["domains"]["sim"]["label_quality"] is None
+    # verify's clip check catches impossible values and a wrong row count (the checksum too, first)
+    with h5py.File(next(ds.glob("shard-*.h5")), "r+") as f:
+        q = f["clips"]["c0"]["corr_quality"]
+        q["track_length"][0] = 1
+        q["observed"][1] = 7
+        first = " | ".join(_check_clip(f["clips"]["c0"], "c0", True))
+        assert "track_length below 2" in first and "bits other than" in first
+        del q["tri_angle_deg"]
+        q.create_dataset("tri_angle_deg", data=np.zeros(99, np.float32))
+        problems = " | ".join(_check_clip(f["clips"]["c0"], "c0", True))
+    assert verify_dataset(ds)[0].endswith("checksum differs from the manifest (file changed or corrupt)")
+    assert "tri_angle_deg has 99 rows for 100" in problems
+
+
+def test_record_rejects_quality_that_does_not_fit():
+    rng = np.random.default_rng(1)
+    rec = ClipRecord(clip_id="c", domain="d", label_type="sfm", frames=[np.zeros((8, 8, 3), np.uint8)] * 2,
+                     fov_masks=[np.ones((8, 8), bool)] * 2, pairs=np.array([[0, 1]], np.int32),
+                     correspondences=[np.ones((5, 4), np.float32)], corr_quality=[_quality(4, rng)])
+    from endomix.errors import InputError
+
+    with pytest.raises(InputError, match="one value per correspondence"):
+        rec.validate()
+
+
+def test_trainer_filters_labels_by_quality(tmp_path):
+    rng = np.random.default_rng(2)
+    ds, rec = _dataset(tmp_path, rng)
+    q = rec.corr_quality[1]
+    cfg = DataConfig(min_track_length=10, min_tri_angle_deg=5.0, max_point_error_px=1.0)
+    keep = quality_keep(q, 60, cfg)
+    want = (q["track_length"] >= 10) & (q["tri_angle_deg"] >= 5) & (q["point_error_px"] <= 1)
+    np.testing.assert_array_equal(keep, want)
+    assert quality_keep(None, 7, cfg).all() and quality_keep(q, 60, DataConfig()).all()
+    # the dataset draws only from the labels that pass (points come back unchanged at the same size)
+    pd = PairDataset(ShardDataset(ds), size=32, corr_per_pair=60, label_filter=cfg)
+    item = pd[1]
+    got = item["pts_s"][item["valid"]].numpy()
+    allowed = rec.correspondences[1][want][:, :2]
+    assert len(got) == int(want.sum())
+    assert all(np.min(np.abs(allowed - g).sum(axis=1)) < 1e-4 for g in got)
+    with pytest.raises(Exception, match="min_track_length"):
+        DataConfig(min_track_length=-1).validate()
