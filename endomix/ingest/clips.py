@@ -513,6 +513,7 @@ def _process_input(
         "skipped": 0,
         "fov": fov_info.get("shape"),
         "status": "ok",
+        "skipped_files": [p.name for p in src.skipped],
     }
     if tail and not cfg.keep_tail:
         log.info(
@@ -545,6 +546,8 @@ def _process_input(
             "size": [int(size[0]), int(size[1])],
             "timestamps_s": [round(float(x), 9) for x in t[a : a + n]],
             "source_frame_indices": [int(i) for i in idx[a : a + n]],
+            # image folders: the number in each frame's file name (gaps in the names are real gaps)
+            "source_frame_numbers": [int(src.numbers[i]) if src.numbers else int(i) for i in idx[a : a + n]],
             "source_timestamps_s": [round(float(scan.timestamps[i]), 9) for i in idx[a : a + n]],
             "backend": src.backend,
             "source_signature": signature,

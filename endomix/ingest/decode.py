@@ -41,10 +41,61 @@ def natural_key(name: str) -> tuple:
     return tuple(int(p) if i % 2 else p.lower() for i, p in enumerate(parts)), name
 
 
+FRAME_STEM = re.compile(r"^(.*?)(\d+)$")
+
+
+@dataclass
+class FrameFiles:
+    """The frames of an image folder (by :func:`frame_files`' rule), their numbers, and the rest."""
+
+    frames: list[Path]
+    numbers: list[int]
+    skipped: list[Path]
+
+
+def _is_colour(path: Path) -> bool:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return img is not None and img.ndim == 3 and img.dtype == np.uint8
+
+
+def frame_files(folder: Path) -> FrameFiles:
+    """Which image files of ``folder`` are the frames of its sequence (docs/clips.md, "Image folders").
+
+    A frame's name is a prefix, then a number, then an image extension (``0007.png``,
+    ``FrameBuffer_0007.png``, ``frame-12.jpg``). The sequence is the largest group of files with one
+    prefix and one extension; a tie goes to the group whose first file is an 8-bit colour image (a
+    depth map next to the RGB frames, ``Depth_0007.png``, is 1-channel or 16-bit), then to the first
+    prefix in name order. Everything else (``mask.bmp``, the other groups, a repeated number) is
+    skipped and listed. Frames are ordered by their number, which is kept (``numbers``).
+    """
+    images = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS),
+                    key=lambda p: natural_key(p.name))
+    groups: dict[tuple[str, str], list[tuple[int, Path]]] = {}
+    for p in images:
+        m = FRAME_STEM.match(p.stem)
+        if m:
+            groups.setdefault((m.group(1), p.suffix.lower()), []).append((int(m.group(2)), p))
+    if not groups:
+        return FrameFiles([], [], images)
+    top = max(len(v) for v in groups.values())
+    tied = sorted(k for k, v in groups.items() if len(v) == top)
+    if len(tied) > 1:
+        colour = [k for k in tied if _is_colour(sorted(groups[k])[0][1])]
+        tied = colour or tied
+    chosen = sorted(groups[tied[0]], key=lambda e: (e[0], natural_key(e[1].name)))
+    frames, numbers = [], []
+    for num, p in chosen:
+        if numbers and numbers[-1] == num:
+            continue  # 7.png and 007.png: one frame number, the first name wins
+        frames.append(p)
+        numbers.append(num)
+    keep = set(frames)
+    return FrameFiles(frames, numbers, [p for p in images if p not in keep])
+
+
 def list_images(folder: Path) -> list[Path]:
-    """Image files directly inside ``folder``, in natural order of their names."""
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS]
-    return sorted(files, key=lambda p: natural_key(p.name))
+    """The frame files of ``folder`` (see :func:`frame_files`), in frame-number order."""
+    return frame_files(folder).frames
 
 
 def to_rgb(frame: np.ndarray, bgr: bool) -> np.ndarray:
@@ -77,6 +128,8 @@ class FrameSource:
     nominal_fps: float | None
     frame_count_hint: int | None
     files: list[Path] = field(default_factory=list)
+    numbers: list[int] = field(default_factory=list)  # image folders: the frame number in each name
+    skipped: list[Path] = field(default_factory=list)  # image folders: files that are not frames
 
     def frames(self, decode: DecodePredicate = None) -> Iterator[tuple[float, np.ndarray | None]]:
         """Yield ``(timestamp_s, frame)`` for every frame; ``frame`` is None where ``decode(i)`` is false."""
@@ -106,14 +159,20 @@ def open_source(path: str | Path, backend: str = "auto", source_fps: float = 30.
 
 def open_image_folder(folder: Path, source_fps: float) -> FrameSource:
     """An image sequence: the folder's images in natural order, timed ``index / source_fps``."""
-    files = list_images(folder)
+    ff = frame_files(folder)
+    files = ff.frames
     if not files:
-        raise InputError(f"folder {folder} holds no images ({', '.join(IMAGE_EXTS)}) to read as a sequence")
+        raise InputError(f"folder {folder} holds no numbered images ({', '.join(IMAGE_EXTS)}, e.g. 0001.png) "
+                         "to read as a sequence")
+    if ff.skipped:
+        log.info("%s: %d files are not frames of the sequence, skipped: %s", folder.name, len(ff.skipped),
+                 ", ".join(p.name for p in ff.skipped[:5]) + (" ..." if len(ff.skipped) > 5 else ""))
     first = cv2.imread(str(files[0]), cv2.IMREAD_UNCHANGED)
     if first is None:
         raise InputError(f"cannot read image {files[0]} (corrupt or unsupported)")
     h, w = first.shape[:2]
-    return FrameSource(folder, "images", "images", (w, h), float(source_fps), len(files), files)
+    return FrameSource(folder, "images", "images", (w, h), float(source_fps), len(files), files, ff.numbers,
+                       ff.skipped)
 
 
 def _image_frames(src: FrameSource, decode: DecodePredicate) -> Iterator[tuple[float, np.ndarray | None]]:

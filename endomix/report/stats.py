@@ -55,6 +55,9 @@ def _collect(datasets: list[str | Path]) -> dict[str, dict[str, Any]]:
                     if lt != "synthetic":
                         pairs = g["pairs"][()]
                         fid = g["frame_ids"][()]
+                        nums = json.loads(g.attrs.get("provenance", "{}")).get("source_frame_numbers")
+                        if nums and len(nums) == len(fid):
+                            fid = np.asarray(nums, np.int64)  # file-name numbers: gaps in the names count
                         if len(pairs):
                             e["gaps"].append(np.abs(fid[pairs[:, 1]] - fid[pairs[:, 0]]).astype(np.int64))
             total = sum(frames_by_dom.values())

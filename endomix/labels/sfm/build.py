@@ -122,6 +122,8 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "clip": {k: clip.meta.get(k) for k in ("clip_id", "source", "source_kind", "start_s", "end_s", "fps",
                                                "n_frames", "original_size", "size", "fov")},
         "source_frame_indices": [int(clip.source_frame_indices[i]) for i in model.frame_ids],
+        "source_frame_numbers": ([int(clip.meta["source_frame_numbers"][i]) for i in model.frame_ids]
+                                 if clip.meta.get("source_frame_numbers") else None),
         "frame_ids": "clip frame indices of the registered frames",
         "matcher": cfg.matcher,
         "camera": {"spec": cfg.camera, "model": model.camera_model,
@@ -237,7 +239,7 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     from endomix.ingest.clips import find_clips, load_clip
     from endomix.shards.builder import BuildSpec, build_dataset
 
-    paths = find_clips(clips)
+    paths = find_clips(clips_from_raw(clips, Path(out)))
     units = []
     for p in paths:
         c = load_clip(p)
@@ -260,6 +262,39 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     colmap_dir = str((out / COLMAP_DIR).resolve()) if cfg.export_colmap else None
     man = build_dataset(out, units, produce_sfm, ProducerConfig(cfg, colmap_dir), spec, ex)
     return record_intrinsics(out, man)
+
+
+def clips_from_raw(inputs: list[str | Path], out: Path) -> list[str | Path]:
+    """Inputs as clip folders or clips roots: a video or an image folder is clipped first.
+
+    A video is cut into clips of the default length (``endomix clip``'s defaults, the tail kept); an
+    image folder becomes one clip of all its frames (one sequence; docs/clips.md "Image folders").
+    The clips go to ``OUT/clips/`` (resumable like any ``endomix clip`` run).
+    """
+    from endomix.ingest.clips import ClipConfig, make_clips
+    from endomix.ingest.decode import VIDEO_EXTS, frame_files
+
+    out_list: list[str | Path] = []
+    for raw in inputs:
+        p = Path(raw)
+        is_clip = (p / "clip.json").is_file() or (p / "clips.json").is_file()
+        if is_clip or (p.is_dir() and any((c / "clip.json").is_file() for c in p.iterdir() if c.is_dir())):
+            out_list.append(p)
+            continue
+        if p.is_file() and p.suffix.lower() in VIDEO_EXTS:
+            cfg = ClipConfig(keep_tail=True)
+        elif p.is_dir() and (n := len(frame_files(p).frames)):
+            cfg = ClipConfig(seconds=n / ClipConfig.fps, keep_tail=True)
+        else:
+            out_list.append(p)  # find_clips says what is wrong with it
+            continue
+        rep = make_clips([p], out / "clips", cfg, command="build-sfm")
+        if rep.failures:
+            raise InputError(f"{p}: could not cut it into clips: {rep.failures[0]['error']}")
+        out_list.extend(out / "clips" / c for c in rep.clips)
+        log.info("%s: %d clip(s) in %s (%s)", p, len(rep.clips), out / "clips",
+                 "one sequence" if p.is_dir() else f"{cfg.seconds:g} s each")
+    return out_list
 
 
 def record_intrinsics(out: Path, man: dict[str, Any]) -> dict[str, Any]:
