@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from endomix.labels.sfm.colmap import SparseModel
-from endomix.labels.sfm.labels import observed_in, point_quality
+from endomix.labels.sfm.labels import observed_in, observed_xy, point_quality
 from endomix.report.stats import dataset_stats, quality_summary
 from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET, ClipRecord
@@ -46,13 +46,21 @@ def test_point_quality_and_observation_flags():
     assert observed_in(m, np.array([0, 1]), 9).tolist() == [True, False]
     assert observed_in(m, np.array([0, 1]), 4).tolist() == [False, True]
     assert observed_in(m, np.array([1, 1, 0]), 0).tolist() == [True, True, True]
+    m.track_xy[:] = np.array([[1, 2], [3, 4], [5, 6], [7, 8]], np.float32)
+    kp = observed_xy(m, np.array([1, 0, 1]), 4)
+    assert kp[0].tolist() == [7, 8] and np.isnan(kp[1]).all() and kp[2].tolist() == [7, 8]
+    assert observed_xy(m, np.array([0]), 9)[0].tolist() == [3, 4]
 
 
 def _quality(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    obs = rng.integers(0, 4, n).astype(np.uint8)
+    res = rng.uniform(0, 1, (2, n)).astype(np.float32)
+    res[0, (obs & OBSERVED_SOURCE) == 0] = np.nan
+    res[1, (obs & OBSERVED_TARGET) == 0] = np.nan
     return {"track_length": rng.integers(2, 30, n).astype(np.int32),
             "tri_angle_deg": rng.uniform(0, 20, n).astype(np.float32),
             "point_error_px": rng.uniform(0, 2, n).astype(np.float32),
-            "observed": rng.integers(0, 4, n).astype(np.uint8)}
+            "observed": obs, "residual_s_px": res[0], "residual_t_px": res[1]}
 
 
 def _dataset(tmp_path, rng, quality=True):
@@ -82,6 +90,8 @@ def test_quality_is_stored_read_back_verified_and_summarised(tmp_path):
     assert st["labels"] == 100 and st["track_length"]["median"] == float(np.median(allq["track_length"]))
     assert abs(st["observed_in_source"] - np.mean(allq["observed"] & OBSERVED_SOURCE > 0)) < 1e-12
     assert abs(st["observed_in_target"] - np.mean(allq["observed"] & OBSERVED_TARGET > 0)) < 1e-12
+    r = np.concatenate([allq["residual_s_px"], allq["residual_t_px"]])
+    assert abs(st["residual_px"]["median"] - np.nanmedian(r)) < 1e-6
     assert quality_summary([]) is None
     # labels without quality (older shards, other label types) read back as None
     ds0, _ = _dataset(tmp_path, rng, quality=False)
@@ -92,8 +102,9 @@ def test_quality_is_stored_read_back_verified_and_summarised(tmp_path):
         q = f["clips"]["c0"]["corr_quality"]
         q["track_length"][0] = 1
         q["observed"][1] = 7
+        q["residual_s_px"][2] = -1.0
         first = " | ".join(_check_clip(f["clips"]["c0"], "c0", True))
-        assert "track_length below 2" in first and "bits other than" in first
+        assert "track_length below 2" in first and "bits other than" in first and "residual_s_px" in first
         del q["tri_angle_deg"]
         q.create_dataset("tri_angle_deg", data=np.zeros(99, np.float32))
         problems = " | ".join(_check_clip(f["clips"]["c0"], "c0", True))

@@ -112,6 +112,10 @@ def quality_summary(parts: list[dict[str, np.ndarray]]) -> dict[str, Any] | None
         v = q[k].astype(np.float64)
         out[k] = {"p5": float(np.percentile(v, 5)), "median": float(np.median(v)),
                   "p95": float(np.percentile(v, 95))}
+    r = np.concatenate([q["residual_s_px"], q["residual_t_px"]]).astype(np.float64)
+    r = r[np.isfinite(r)]
+    out["residual_px"] = None if not len(r) else {"p5": float(np.percentile(r, 5)), "median": float(np.median(r)),
+                                                 "p95": float(np.percentile(r, 95))}
     obs = q["observed"]
     out["observed_in_source"] = float(np.mean(obs & OBSERVED_SOURCE > 0))
     out["observed_in_target"] = float(np.mean(obs & OBSERVED_TARGET > 0))

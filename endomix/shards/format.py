@@ -22,8 +22,11 @@ LABEL_TYPES = ("sfm", "synthetic", "depth")
 # Per-correspondence quality (SfM labels; docs/format.md): one value per row of ``corr``, stored in
 # the clip's ``corr_quality`` group. ``observed``: bit 0 = the 3D point is observed (a keypoint of
 # its track) in the source frame, bit 1 = in the target frame; 0 = only projected into both.
+# ``residual_s_px`` / ``residual_t_px``: distance from the label's point to the point's own keypoint
+# in that frame (NaN where it is not observed there): what a user can check without ground truth.
 QUALITY_FIELDS: dict[str, type] = {"track_length": np.int32, "tri_angle_deg": np.float32,
-                                   "point_error_px": np.float32, "observed": np.uint8}
+                                   "point_error_px": np.float32, "observed": np.uint8,
+                                   "residual_s_px": np.float32, "residual_t_px": np.float32}
 OBSERVED_SOURCE, OBSERVED_TARGET = 1, 2
 FRAME_ENCODINGS = ("png", "jpeg", "raw")
 

@@ -111,4 +111,9 @@ def _check_quality(q, n_corr: int, where: str, deep: bool) -> list[str]:
         out.append(f"{where}: corr_quality/point_error_px negative or not finite")
     if obs.max() > OBSERVED_SOURCE | OBSERVED_TARGET:
         out.append(f"{where}: corr_quality/observed has bits other than source (1) and target (2)")
+    for name, bit in (("residual_s_px", OBSERVED_SOURCE), ("residual_t_px", OBSERVED_TARGET)):
+        r = q[name][()]
+        seen = (obs & bit) > 0
+        if np.any(np.isnan(r) != ~seen) or np.any(r[seen] < 0):
+            out.append(f"{where}: corr_quality/{name} must be >= 0 where observed and NaN elsewhere")
     return out

@@ -157,9 +157,21 @@ def point_quality(model: SparseModel) -> dict[str, np.ndarray]:
 
 def observed_in(model: SparseModel, point_ids: np.ndarray, frame_id: int) -> np.ndarray:
     """(N,) bool: point ``point_ids[i]`` has a keypoint in clip frame ``frame_id`` (not just a projection)."""
-    keys = model.track_point.astype(np.int64) * (int(model.frame_ids.max()) + 1) + model.track_frames
-    want = np.asarray(point_ids, np.int64) * (int(model.frame_ids.max()) + 1) + int(frame_id)
-    return np.isin(want, keys)
+    return ~np.isnan(observed_xy(model, point_ids, frame_id)[:, 0])
+
+
+def observed_xy(model: SparseModel, point_ids: np.ndarray, frame_id: int) -> np.ndarray:
+    """(N,2) the keypoint of point ``point_ids[i]`` in clip frame ``frame_id``; NaN where it has none."""
+    f = int(model.track_frames.max(initial=int(model.frame_ids.max(initial=0)))) + 1
+    keys = model.track_point.astype(np.int64) * f + model.track_frames
+    order = np.argsort(keys, kind="stable")
+    want = np.asarray(point_ids, np.int64) * f + int(frame_id)
+    pos = np.clip(np.searchsorted(keys[order], want), 0, max(len(keys) - 1, 0))
+    out = np.full((len(want), 2), np.nan)
+    if len(keys):
+        hit = keys[order][pos] == want
+        out[hit] = model.track_xy[order[pos[hit]]]
+    return out
 
 
 def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: SfmConfig) -> FrameView:
@@ -248,9 +260,13 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: SfmConfig, seed: int,
     pq = point_quality(model)
     quality = []
     for (a, b), ids in zip(pairs, pids, strict=True):
-        obs = (observed_in(model, ids, int(model.frame_ids[a])).astype(np.uint8) * OBSERVED_SOURCE
-               | observed_in(model, ids, int(model.frame_ids[b])).astype(np.uint8) * OBSERVED_TARGET)
-        quality.append({**{k: v[ids] for k, v in pq.items()}, "observed": obs})
+        kp_s = observed_xy(model, ids, int(model.frame_ids[a]))
+        kp_t = observed_xy(model, ids, int(model.frame_ids[b]))
+        obs = ((~np.isnan(kp_s[:, 0])).astype(np.uint8) * OBSERVED_SOURCE
+               | (~np.isnan(kp_t[:, 0])).astype(np.uint8) * OBSERVED_TARGET)
+        quality.append({**{k: v[ids] for k, v in pq.items()}, "observed": obs,
+                        "residual_s_px": np.linalg.norm(views[a].xy[ids] - kp_s, axis=1).astype(np.float32),
+                        "residual_t_px": np.linalg.norm(views[b].xy[ids] - kp_t, axis=1).astype(np.float32)})
     counts = [len(c) for c in corrs]
     stats = {
         "pairs_considered": int(len(cand_pairs)),
