@@ -141,3 +141,38 @@ def test_trainer_filters_labels_by_quality(tmp_path):
     assert all(np.min(np.abs(allowed - g).sum(axis=1)) < 1e-4 for g in got)
     with pytest.raises(Exception, match="min_track_length"):
         DataConfig(min_track_length=-1).validate()
+
+
+def test_self_audit_reads_residuals_camera_and_flags(tmp_path):
+    from endomix.report.audit import AuditConfig, audit_dataset
+
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(4)]
+    corrs = [rng.uniform(2, 29, (n, 4)).astype(np.float32) for n in (50, 70, 30)]
+    qual = [_quality(len(c), rng) for c in corrs]
+    intr = {"status": "suspect", "suspect": True, "reasons": ["focal 900.0 px is outside 7.0-138.6 px"],
+            "prior": {"f_min": 7.0, "f_max": 138.6}}
+    rec = ClipRecord(clip_id="c0", domain="sim", label_type="sfm", frames=frames,
+                     fov_masks=[np.ones((32, 32), bool)] * 4, pairs=np.array([[0, 1], [1, 2], [0, 3]], np.int32),
+                     correspondences=corrs, frame_ids=np.array([0, 1, 2, 4]), K=np.diag([900.0, 900.0, 1.0]),
+                     corr_quality=qual, provenance={"clip": {"n_frames": 5}},
+                     quality={"intrinsics": intr, "frames_total": 5})
+    out = tmp_path / "ds"
+    build_dataset(out, [{"id": "c0"}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
+    res = audit_dataset(out, None, AuditConfig(residual_p95_limit=0.5))
+    row = res.summary["clips"][0]
+    r = np.concatenate([np.concatenate([q["residual_s_px"], q["residual_t_px"]]) for q in qual])
+    assert abs(row["residual_p95"] - np.nanpercentile(r, 95)) < 1e-6
+    assert abs(row["residual_median"] - np.nanmedian(r)) < 1e-6
+    obs = np.concatenate([q["observed"] for q in qual])
+    assert abs(row["observed_both"] - np.mean(obs == 3)) < 1e-12
+    assert row["focal"] == 900.0 and row["focal_prior"] == [7.0, 138.6] and row["camera_status"] == "suspect"
+    fl = " | ".join(row["flags"])
+    assert "camera suspect: focal 900.0" in fl and "registered 4/5 frames" in fl and "residual p95" in fl
+    assert res.summary["overall"]["clips_flagged"] == ["c0"]
+    # a generous limit and a trusted camera leave only what is really off
+    rec.quality = {"intrinsics": {**intr, "status": "self_calibrated", "suspect": False}, "frames_total": 4}
+    out2 = tmp_path / "ds2"
+    rec.provenance = {"clip": {"n_frames": 4}}
+    build_dataset(out2, [{"id": "c0"}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
+    assert audit_dataset(out2, None, AuditConfig(residual_p95_limit=5.0)).summary["clips"][0]["flags"] == []

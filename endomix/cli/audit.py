@@ -87,6 +87,9 @@ def register(app: typer.Typer) -> None:
             else:
                 rows, cols = table_rows(res.summary)
                 typer.echo(table(rows, cols))
+                for r in res.summary["clips"]:
+                    for fl in r.get("flags", []):
+                        typer.echo(f"  {r['clip']}: {fl}")
                 if gap_rows(res.summary):
                     typer.echo("\nby gap (all clips):")
                     typer.echo(table(gap_rows(res.summary), GAP_COLUMNS))

@@ -58,6 +58,9 @@ class AuditConfig:
     rel_threshold: float = 0.02
     neighbour_threshold: float = 0.1
     seed: int = 0
+    # self-audit flags (docs/audit.md, "Self-audit"): calibrated on the simulator
+    residual_p95_limit: float = 1.0
+    min_registered_ratio: float = 0.9
 
     def validate(self) -> None:
         if self.max_pairs is not None and self.max_pairs < 1:
@@ -86,6 +89,7 @@ class ClipData:
     quality: dict[str, Any]
     shard: Path
     encoding: str
+    corr_quality: dict[str, np.ndarray] | None = None  # per-label quality rows (SfM labels), aligned with corr
 
     def corr_of(self, p: int) -> np.ndarray:
         return self.corr[self.offsets[p] : self.offsets[p + 1]]
@@ -119,6 +123,9 @@ def iter_clips(dataset: str | Path):
                     cam_from_world=g["cam_from_world"][()] if "cam_from_world" in g else None,
                     provenance=json.loads(g.attrs.get("provenance", "{}")),
                     quality=json.loads(g.attrs.get("quality", "{}")),
+                    corr_quality=(
+                        {k: g["corr_quality"][k][()] for k in g["corr_quality"]} if "corr_quality" in g else None
+                    ),
                     shard=path,
                     encoding=str(g.attrs["frame_encoding"]),
                 )
@@ -401,6 +408,52 @@ def _match_gt(clip: ClipData, gts: dict[Path, GroundTruth]) -> GroundTruth | Non
     raise InputError(f"clip {clip.clip_id}: its source {src!r} is under none of the --ground-truth folders")
 
 
+def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, Any]:
+    """What a user can check without ground truth, for the pairs ``sel`` of one clip.
+
+    From the labels' stored quality (``corr_quality``): the observed-keypoint residual (label point
+    against the 3D point's own keypoint, in the source and target frames where it is observed),
+    the share of labels observed in both frames, the triangulation angle; from the clip's quality:
+    the focal length, its prior and how far the camera is trusted. ``flags`` lists what looks
+    wrong (camera suspect or re-mapped, few registered frames, residual p95 above
+    ``residual_p95_limit``, no stored quality).
+    """
+    out: dict[str, Any] = {}
+    flags = []
+    intr = clip.quality.get("intrinsics") or {}
+    if clip.K is not None:
+        out["focal"] = float(np.median(clip.K[:, 0, 0]))
+    prior = intr.get("prior") or {}
+    if prior:
+        out["focal_prior"] = [prior.get("f_min"), prior.get("f_max")]
+    out["camera_status"] = intr.get("status")
+    if intr.get("suspect"):
+        flags.append("camera suspect: " + "; ".join(intr.get("reasons", [])))
+    elif intr.get("status") in ("remapped_pinhole", "fixed_at_prior"):
+        flags.append(f"camera {intr['status']}: self-calibration was implausible")
+    n_clip = clip_frame_count(clip)
+    if n_clip and len(clip.frame_ids) / n_clip < cfg.min_registered_ratio:
+        flags.append(f"registered {len(clip.frame_ids)}/{n_clip} frames")
+    q = clip.corr_quality
+    if q is None or "residual_s_px" not in q:
+        flags.append("no per-label quality stored (rebuild with a current endomix)")
+        out["flags"] = flags
+        return out
+    rows = np.concatenate([np.arange(clip.offsets[p], clip.offsets[p + 1]) for p in sel]) if len(sel) else []
+    rows = np.asarray(rows, np.int64)
+    r = np.concatenate([q["residual_s_px"][rows], q["residual_t_px"][rows]]).astype(np.float64)
+    r = r[np.isfinite(r)]
+    obs = q["observed"][rows]
+    out["residual_median"] = float(np.median(r)) if len(r) else None
+    out["residual_p95"] = float(np.percentile(r, 95)) if len(r) else None
+    out["observed_both"] = float(np.mean(obs == 3)) if len(obs) else None
+    out["tri_angle_median"] = float(np.median(q["tri_angle_deg"][rows])) if len(rows) else None
+    if out["residual_p95"] is not None and out["residual_p95"] > cfg.residual_p95_limit:
+        flags.append(f"residual p95 {out['residual_p95']:.2f} px above {cfg.residual_p95_limit:g} px")
+    out["flags"] = flags
+    return out
+
+
 @dataclass
 class AuditResult:
     """The report (``summary``, JSON-able) and every scored error (for plots)."""
@@ -497,10 +550,12 @@ def audit_dataset(
                 row["alignment"] = {k: v for k, v in al.items() if k != "residuals_sq_sum"}
                 sq_sum += al.get("residuals_sq_sum", 0.0)
                 n_cams += al["frames"]
+        row.update(self_audit(clip, sel, cfg))
         rows.append(row)
     err_all = np.concatenate(all_err) if all_err else np.zeros(0)
     status_all = np.concatenate(all_status) if all_status else np.zeros(0, np.int8)
     errors = err_all[status_all != GT_UNSCORABLE]
+    flagged = [r["clip"] for r in rows if r.get("flags")]
     overall: dict[str, Any] = {
         "clips": len(rows),
         "pairs": int(sum(r["pairs"] for r in rows)),
@@ -512,6 +567,7 @@ def audit_dataset(
         "coverage": float(
             np.average([r["coverage"] for r in rows], weights=[max(1, r["pairs_scored"]) for r in rows])
         ),
+        "clips_flagged": flagged,
     }
     if gts:
         overall.update(scored_stats(err_all, status_all))
@@ -532,6 +588,7 @@ def audit_dataset(
             "rel_threshold": cfg.rel_threshold,
             "neighbour_threshold": cfg.neighbour_threshold,
             "seed": cfg.seed,
+            "residual_p95_limit": cfg.residual_p95_limit,
         },
         "clips": rows,
         "overall": overall,
@@ -560,12 +617,19 @@ TABLE_COLUMNS = [
     "scale",
     "ate_rmse",
     "rot_err_deg",
+    "focal",
+    "camera_status",
+    "residual_median",
+    "residual_p95",
+    "observed_both",
+    "flags",
 ]
 
 
 def table_rows(summary: dict[str, Any]) -> tuple[list[dict[str, Any]], list[str]]:
     """Rows (per clip, then 'overall') and the columns that have values, for a text table."""
-    rows = [{k: ("-" if r.get(k) is None else r.get(k)) for k in TABLE_COLUMNS} for r in summary["clips"]]
+    rows = [{k: ("-" if r.get(k) is None else r.get(k)) for k in TABLE_COLUMNS}
+            | {"flags": len(r.get("flags", []))} for r in summary["clips"]]
     o = summary["overall"]
     rows.append(
         {k: ("-" if o.get(k) is None else o.get(k)) for k in TABLE_COLUMNS}
