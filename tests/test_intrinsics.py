@@ -173,4 +173,13 @@ def test_build_records_suspect_cameras_in_the_manifest_and_honours_mask(sim_grap
         g = f["clips"]["sim_c0000"]
         np.testing.assert_array_equal(g["fov_masks"][0].astype(bool), mask)
         prov = json.loads(g.attrs["provenance"])
+        g_frame_ids, g_K = g["frame_ids"][()], g["K"][0]
     assert prov["camera"]["mask"] == str(tmp_path / "mask.png")
+    # the exported COLMAP model reads back as the labelled one (re-labelling without re-mapping)
+    from endomix.labels.sfm.colmap import load_model
+
+    m = load_model(tmp_path / "ds" / "colmap" / "sim_c0000", 160, 160)
+    np.testing.assert_array_equal(m.frame_ids, g_frame_ids)
+    np.testing.assert_allclose(m.K, g_K, atol=1e-9)
+    with pytest.raises(InputError, match="no COLMAP model"):
+        load_model(tmp_path, 160, 160)

@@ -301,6 +301,23 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
     return model
 
 
+def load_model(model_dir: str | Path, width: int, height: int) -> SparseModel:
+    """Read a model that :func:`reconstruct` exported (``DATASET/colmap/<clip_id>/``) back as a
+    :class:`SparseModel`, so labelling can be re-run without matching and mapping again. Image names
+    are ``<clip frame index>.png`` (what the export writes)."""
+    import pycolmap
+
+    p = Path(model_dir)
+    if not (p / "images.bin").is_file() and not (p / "images.txt").is_file():
+        raise InputError(f"{p} holds no COLMAP model (images.bin); pass DATASET/colmap/<clip_id>")
+    rec = pycolmap.Reconstruction(str(p))
+    try:
+        id_to_frame = {iid: int(Path(im.name).stem) for iid, im in rec.images.items()}
+    except ValueError:
+        raise InputError(f"{p}: image names are not clip frame indices (000123.png); not an endomix export") from None
+    return _to_numpy(rec, id_to_frame, width, height, num_models=1)
+
+
 def _to_numpy(rec, id_to_frame: dict[int, int], width: int, height: int, num_models: int) -> SparseModel:
     cam = next(iter(rec.cameras.values()))
     K = np.asarray(cam.calibration_matrix(), np.float64).copy()
