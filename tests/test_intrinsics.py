@@ -183,3 +183,12 @@ def test_build_records_suspect_cameras_in_the_manifest_and_honours_mask(sim_grap
     np.testing.assert_allclose(m.K, g_K, atol=1e-9)
     with pytest.raises(InputError, match="no COLMAP model"):
         load_model(tmp_path, 160, 160)
+
+
+def test_cli_fov_deg_and_mask_errors_are_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+
+    r = CliRunner().invoke(app, ["build-sfm", str(tmp_path), "--out", str(tmp_path / "o"), "--fov-deg", "120"])
+    assert r.exit_code == 2 and "--fov-deg must be MIN:MAX" in r.output and len(r.output.strip().splitlines()) == 1
