@@ -59,7 +59,8 @@ class AuditConfig:
     neighbour_threshold: float = 0.1
     seed: int = 0
     # self-audit flags (docs/audit.md, "Self-audit"): calibrated on the simulator
-    residual_p95_limit: float = 1.0
+    residual_p95_limit: float = 1.2
+    min_observed_both: float = 0.15
     min_registered_ratio: float = 0.9
 
     def validate(self) -> None:
@@ -416,7 +417,8 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
     the share of labels observed in both frames, the triangulation angle; from the clip's quality:
     the focal length, its prior and how far the camera is trusted. ``flags`` lists what looks
     wrong (camera suspect or re-mapped, few registered frames, residual p95 above
-    ``residual_p95_limit``, no stored quality).
+    ``residual_p95_limit``, fewer than ``min_observed_both`` of the labels observed in both frames,
+    no stored quality). The limits come from the simulator (docs/audit.md, "Calibration").
     """
     out: dict[str, Any] = {}
     flags = []
@@ -450,6 +452,9 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
     out["tri_angle_median"] = float(np.median(q["tri_angle_deg"][rows])) if len(rows) else None
     if out["residual_p95"] is not None and out["residual_p95"] > cfg.residual_p95_limit:
         flags.append(f"residual p95 {out['residual_p95']:.2f} px above {cfg.residual_p95_limit:g} px")
+    if out["observed_both"] is not None and out["observed_both"] < cfg.min_observed_both:
+        flags.append(f"only {out['observed_both']:.0%} of labels observed in both frames "
+                     f"(below {cfg.min_observed_both:.0%})")
     out["flags"] = flags
     return out
 

@@ -1,0 +1,106 @@
+"""Calibrate the self-audit against the simulator (docs/audit.md, "Calibration").
+
+For every ``ROOT/<name>/sim`` (an ``endomix simulate`` output) with datasets ``ROOT/<name>/sfm_<mode>``
+(``build-sfm`` outputs of its clip), every label is scored against the exact ground truth and set
+next to what the self-audit sees without it: per pair and per clip, the observed-keypoint residual
+p95 and the share of labels observed in both frames. Writes ``calibration.json`` and the plot.
+
+    endomix simulate --out cal/colon31/sim --frames 40 --size 192 --scene colon --seed 31 --video
+    endomix clip cal/colon31/sim/video.mp4 --out cal/colon31/clips --seconds 40 --keep-tail
+    endomix build-sfm cal/colon31/clips --out cal/colon31/sfm_default --matcher sift --max-gap 20
+    python benchmarks/self_audit_calibration.py cal --plot docs/img/self_audit_calibration.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from endomix.report.audit import GT_UNSCORABLE, AuditConfig, GroundTruth, _open_gt, gt_frame_indices, iter_clips
+from endomix.report.audit import pair_errors as score_pair
+
+
+def collect(root: Path) -> dict:
+    cfg = AuditConfig()
+    pairs, clips = [], []
+    for sim in sorted(root.glob("*/sim")):
+        gt = GroundTruth(_open_gt(sim, "generic"))
+        for ds in sorted(sim.parent.glob("sfm_*")):
+            for clip in iter_clips(ds):
+                q = clip.corr_quality
+                gidx = gt_frame_indices(clip)
+                sx, sy = clip.width / gt.seq.size[0], clip.height / gt.seq.size[1]
+                ok_all, e_all, r_all, o_all = [], [], [], []
+                for p in range(len(clip.pairs)):
+                    s, t = (int(v) for v in clip.pairs[p])
+                    e, st = score_pair(clip.corr_of(p), gt, int(gidx[s]), int(gidx[t]), sx, sy, cfg)
+                    o0, o1 = clip.offsets[p], clip.offsets[p + 1]
+                    r = np.concatenate([q["residual_s_px"][o0:o1], q["residual_t_px"][o0:o1]])
+                    r = r[np.isfinite(r)]
+                    ok = st != GT_UNSCORABLE
+                    pairs.append({"clip": f"{sim.parent.name}/{ds.name}",
+                                  "gap": int(clip.frame_ids[t] - clip.frame_ids[s]),
+                                  "residual_p95": float(np.percentile(r, 95)) if len(r) else None,
+                                  "observed_both": float(np.mean(q["observed"][o0:o1] == 3)),
+                                  "within_3px_scored": float(np.mean(e[ok] <= 3)) if ok.any() else None,
+                                  "labels": int(ok.sum())})
+                    ok_all.append(ok), e_all.append(e), r_all.append(r), o_all.append(q["observed"][o0:o1])
+                ok, e, r, o = (np.concatenate(x) for x in (ok_all, e_all, r_all, o_all))
+                clips.append({"clip": f"{sim.parent.name}/{ds.name}", "residual_median": float(np.median(r)),
+                              "residual_p95": float(np.percentile(r, 95)), "observed_both": float(np.mean(o == 3)),
+                              "within_3px_scored": float(np.mean(e[ok] <= 3)),
+                              "focal": float(clip.K[0, 0, 0]), "focal_gt": float(gt.seq.K[0, 0] * sx)})
+    return {"pairs": pairs, "clips": clips}
+
+
+def plot(d: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    P = [p for p in d["pairs"] if p["residual_p95"] is not None and p["within_3px_scored"] is not None]
+    r = np.array([p["residual_p95"] for p in P])
+    w = 100 * np.array([p["within_3px_scored"] for p in P])
+    ob = 100 * np.array([p["observed_both"] for p in P])
+    loose = np.array(["loose" in p["clip"] for p in P])
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+    kinds = (("default labelling", ~loose, "#3a7bd5"),
+             ("loose (no affine / target-visibility check)", loose, "#d53a3a"))
+    for lab, m, c in kinds:
+        ax[0].scatter(r[m], w[m], s=4, alpha=0.35, c=c, label=lab)
+        ax[1].scatter(ob[m], w[m], s=4, alpha=0.35, c=c, label=lab)
+    for cl in d["clips"]:
+        ax[0].scatter(cl["residual_p95"], 100 * cl["within_3px_scored"], marker="*", s=160,
+                      c="#7a0000" if "loose" in cl["clip"] else "k")
+    for a in ax:
+        a.axhline(99, color="grey", ls=":", lw=0.8)
+        a.set_ylim(50, 100.5)
+        a.set_ylabel("labels within 3 px of ground truth (%)")
+        a.legend(loc="lower right", fontsize=8)
+    ax[0].set_xlabel("self-audit: observed-keypoint residual p95 of the pair (px)")
+    ax[0].set_title("per pair (dots) and per clip (stars)")
+    ax[1].set_xlabel("self-audit: labels observed in both frames (%)")
+    ax[1].set_title("per pair")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root", type=Path)
+    ap.add_argument("--plot", type=Path, default=None)
+    a = ap.parse_args()
+    d = collect(a.root)
+    (a.root / "calibration.json").write_text(json.dumps(d, indent=1))
+    for c in d["clips"]:
+        print(json.dumps(c))
+    if a.plot:
+        plot(d, a.plot)
+
+
+if __name__ == "__main__":
+    main()
