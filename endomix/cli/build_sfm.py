@@ -10,7 +10,8 @@ import typer
 from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, run, table
 
 _Opt = typer.Option
-Clips = Annotated[list[Path], typer.Argument(help="Clip folders or clips roots (from `endomix clip`).")]
+Clips = Annotated[list[Path], typer.Argument(help="Clip folders or clips roots (from `endomix clip`), or a "
+                                               "video or image folder (clipped first).")]
 OutDir = Annotated[Path, _Opt("--out", "-o", help="Dataset folder to write (resumable).")]
 Matcher = Annotated[str | None, _Opt("--matcher", help="loftr (default), sift or endomatcher.")]
 Weights = Annotated[str | None, _Opt("--weights", help="LoFTR / EndoMatcher checkpoint.")]
