@@ -20,13 +20,14 @@ def _write(path, img):
 def test_frame_rule_picks_the_rgb_sequence_and_lists_the_rest(tmp_path):
     rng = np.random.default_rng(0)
     for n in (0, 7, 13):
-        _write(tmp_path / f"FrameBuffer_{n:04d}.png", rng.integers(0, 255, (16, 16, 3), dtype=np.uint8))
+        # SimCol3D's frames are 16-bit RGBA, its depth maps 16-bit 1-channel
+        _write(tmp_path / f"FrameBuffer_{n:04d}.png", rng.integers(0, 65535, (16, 16, 4), dtype=np.uint16))
         _write(tmp_path / f"Depth_{n:04d}.png", rng.integers(0, 65535, (16, 16), dtype=np.uint16))
     _write(tmp_path / "mask.bmp", np.full((16, 16), 255, np.uint8))
     _write(tmp_path / "FrameBuffer_0013.jpg", np.zeros((16, 16, 3), np.uint8))  # another extension
     (tmp_path / "notes.txt").write_text("not an image")
     ff = frame_files(tmp_path)
-    # 3 RGB frames tie with 3 depth maps: the 8-bit colour group wins
+    # 3 colour frames tie with 3 depth maps: the colour group wins
     assert [p.name for p in ff.frames] == ["FrameBuffer_0000.png", "FrameBuffer_0007.png", "FrameBuffer_0013.png"]
     assert ff.numbers == [0, 7, 13]
     assert sorted(p.name for p in ff.skipped) == sorted(
@@ -70,3 +71,11 @@ def test_build_sfm_takes_an_image_folder_directly(tmp_path, bladder_frames):
     # gaps are in file-name frame numbers: 11 frames 0..151 apart, not clip indices 1..10
     assert st["frame_gap"]["max"] > 20 and st["frame_gap"]["min"] >= 6, st["frame_gap"]
     assert st["label_quality"]["labels"] == man["totals"]["correspondences"]
+
+
+def test_frame_rule_on_the_real_simcol3d_folder(shared_data):
+    """Its RGBA frames and 16-bit depth maps tie at 10 files each: the frames win."""
+    ff = frame_files(shared_data / "simcol3d-colon")
+    assert [p.name for p in ff.frames] == [f"FrameBuffer_{i:04d}.png" for i in range(10)]
+    assert ff.numbers == list(range(10)) and len(ff.skipped) == 10
+    assert all(p.name.startswith("Depth_") for p in ff.skipped)

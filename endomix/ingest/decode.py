@@ -55,7 +55,7 @@ class FrameFiles:
 
 def _is_colour(path: Path) -> bool:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    return img is not None and img.ndim == 3 and img.dtype == np.uint8
+    return img is not None and img.ndim == 3 and img.shape[2] >= 3
 
 
 def frame_files(folder: Path) -> FrameFiles:
@@ -63,10 +63,11 @@ def frame_files(folder: Path) -> FrameFiles:
 
     A frame's name is a prefix, then a number, then an image extension (``0007.png``,
     ``FrameBuffer_0007.png``, ``frame-12.jpg``). The sequence is the largest group of files with one
-    prefix and one extension; a tie goes to the group whose first file is an 8-bit colour image (a
-    depth map next to the RGB frames, ``Depth_0007.png``, is 1-channel or 16-bit), then to the first
-    prefix in name order. Everything else (``mask.bmp``, the other groups, a repeated number) is
-    skipped and listed. Frames are ordered by their number, which is kept (``numbers``).
+    prefix and one extension; a tie goes to the group whose first file is a colour image (3 or 4
+    channels, any bit depth: SimCol3D's frames are 16-bit RGBA; a depth map next to them,
+    ``Depth_0007.png``, is 1-channel), then to the first prefix in name order. Everything else
+    (``mask.bmp``, the other groups, a repeated number) is skipped and listed. Frames are ordered
+    by their number, which is kept (``numbers``).
     """
     images = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS),
                     key=lambda p: natural_key(p.name))
