@@ -28,7 +28,14 @@ def register(app: typer.Typer) -> None:
 
         def body() -> None:
             from endomix.errors import EndomixError, InputError
-            from endomix.report.stats import COLUMNS, dataset_stats, stats_rows, write_plots
+            from endomix.report.stats import (
+                COLUMNS,
+                QUALITY_COLUMNS,
+                dataset_stats,
+                quality_rows,
+                stats_rows,
+                write_plots,
+            )
             from endomix.shards.reader import check_checksums
 
             good, failed = [], []
@@ -51,6 +58,10 @@ def register(app: typer.Typer) -> None:
                 typer.echo(markdown_table(stats_rows(stats), COLUMNS))
             else:
                 typer.echo(table(stats_rows(stats), COLUMNS))
+            if not json_out and quality_rows(stats):
+                typer.echo("\nlabel quality (SfM; track length, triangulation angle in degrees, point error in px):")
+                fmt = markdown_table if markdown else table
+                typer.echo(fmt(quality_rows(stats), QUALITY_COLUMNS))
             for f in failed:
                 typer.echo(f"failed {f['dataset']}: {f['error']}", err=True)
             if failed:

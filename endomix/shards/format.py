@@ -20,6 +20,15 @@ READABLE_VERSIONS = (1, 2)  # version 1 shards read the same, without camera_mod
 MANIFEST_SCHEMA = "endomix.dataset"
 MANIFEST_NAME = "manifest.json"
 LABEL_TYPES = ("sfm", "synthetic", "depth")
+# Per-correspondence quality (SfM labels; docs/format.md): one value per row of ``corr``, stored in
+# the clip's ``corr_quality`` group. ``observed``: bit 0 = the 3D point is observed (a keypoint of
+# its track) in the source frame, bit 1 = in the target frame; 0 = only projected into both.
+# ``residual_s_px`` / ``residual_t_px``: distance from the label's point to the point's own keypoint
+# in that frame (NaN where it is not observed there): what a user can check without ground truth.
+QUALITY_FIELDS: dict[str, type] = {"track_length": np.int32, "tri_angle_deg": np.float32,
+                                   "point_error_px": np.float32, "observed": np.uint8,
+                                   "residual_s_px": np.float32, "residual_t_px": np.float32}
+OBSERVED_SOURCE, OBSERVED_TARGET = 1, 2
 FRAME_ENCODINGS = ("png", "jpeg", "raw")
 
 
@@ -51,6 +60,7 @@ class ClipRecord:
     quality: dict[str, Any] = field(default_factory=dict)
     camera_model: str = ""
     distortion: np.ndarray | None = None
+    corr_quality: list[dict[str, np.ndarray]] | None = None  # per pair, QUALITY_FIELDS arrays
 
     def validate(self) -> None:
         """Check shapes and types before anything is written."""
@@ -80,6 +90,13 @@ class ClipRecord:
                 raise InputError(f"clip {self.clip_id}: distortion must be finite (k,) or (N,k)")
             if not self.camera_model:
                 raise InputError(f"clip {self.clip_id}: distortion needs its camera_model")
+        if self.corr_quality is not None:
+            if len(self.corr_quality) != len(pairs):
+                raise InputError(f"clip {self.clip_id}: {len(self.corr_quality)} quality sets for {len(pairs)} pairs")
+            for c, q in zip(self.correspondences, self.corr_quality, strict=True):
+                if set(q) != set(QUALITY_FIELDS) or any(len(v) != len(c) for v in q.values()):
+                    raise InputError(f"clip {self.clip_id}: corr_quality needs {sorted(QUALITY_FIELDS)}, "
+                                     "one value per correspondence")
 
 
 @dataclass
@@ -103,3 +120,4 @@ class PairSample:
     camera_model: str = ""  # COLMAP model name of K_s/K_t, "" when not stored (version 1 shards)
     dist_s: np.ndarray | None = None  # that model's distortion parameters (COLMAP order)
     dist_t: np.ndarray | None = None
+    quality: dict[str, np.ndarray] | None = None  # QUALITY_FIELDS rows aligned with corr (SfM labels)

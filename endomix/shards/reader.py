@@ -139,6 +139,7 @@ class _OpenClip:
         self.H = g["homographies"][()] if "homographies" in g else None
         self.dist = g["distortion"][()] if "distortion" in g else None  # schema version >= 2
         self.camera_model = str(g.attrs.get("camera_model", ""))
+        self.quality = {k: g["corr_quality"][k] for k in g["corr_quality"]} if "corr_quality" in g else None
 
     def mask(self, i: int) -> np.ndarray:
         return self.masks[i].astype(bool)
@@ -254,6 +255,7 @@ class ShardDataset:
             camera_model=oc.camera_model,
             dist_s=None if oc.dist is None else oc.dist[s],
             dist_t=None if oc.dist is None else oc.dist[t],
+            quality=None if oc.quality is None else {k: np.asarray(v[o0:o1]) for k, v in oc.quality.items()},
         )
 
     def __getitem__(self, index: int) -> PairSample:
