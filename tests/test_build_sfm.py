@@ -217,7 +217,9 @@ def test_build_writes_sfm_shards_and_reports_failures(local_build):
         assert q["registered_frames"] == len(g["frames"]) >= 4
         assert g["cam_from_world"].shape == (len(g["frames"]), 4, 4)
         # The camera model and its distortion sit next to K (schema version 2), as in the provenance.
-        assert g.attrs["camera_model"] == prov["camera"]["model"] == "SIMPLE_RADIAL"
+        # SIMPLE_RADIAL unless the intrinsics check re-mapped an implausible camera (docs/sfm.md)
+        assert g.attrs["camera_model"] == prov["camera"]["model"]
+        assert prov["camera"]["model"] in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE")
         np.testing.assert_allclose(g["distortion"][()], np.tile(prov["camera"]["dist"], (len(g["frames"]), 1)))
         assert prov["matcher"] == "sift" and prov["options"]["max_gap"] == 10
         assert len(prov["source_frame_indices"]) == len(g["frames"])
