@@ -125,13 +125,16 @@ def run_one(name: str, matcher: str, clip: Path, gt: Path | None, fmt: str, out:
     shutil.rmtree(ds, ignore_errors=True)
     cfg = SfmConfig(matcher=matcher, max_gap=20, seed=0, device=args.device,
                     lightglue_max_keypoints=args.max_keypoints, hybrid_min_sift_matches=args.hybrid_min,
+                    hybrid_all_pairs=args.hybrid_all,
                     # the pure learned seeds get the sparse graph; sift and sift+<learned> the default one
                     **({"window": args.window, "long_gaps": tuple(args.long_gaps)}
                        if matcher in ("disk-lightglue", "aliked-lightglue") or args.same_graph else {}))
     h = _Seconds()
     logging.getLogger("endomix").addHandler(h)
     t0 = time.perf_counter()
-    row: dict = {"data": name, "matcher": matcher, "window": cfg.window, "long_gaps": list(cfg.long_gaps),
+    union = "+" in matcher and (args.hybrid_all or args.hybrid_min >= 10**6)
+    label = f"{matcher} (every pair)" if union else (f"{matcher} (< {args.hybrid_min})" if "+" in matcher else matcher)
+    row: dict = {"data": name, "matcher": label, "window": cfg.window, "long_gaps": list(cfg.long_gaps),
                  "max_keypoints": cfg.lightglue_max_keypoints if matcher != "sift" else cfg.sift_max_keypoints}
     try:
         man = build_sfm([clip], ds, cfg, cache_dir=out / "cache" / f"{name}-{matcher}", keep_cache=True)
@@ -190,6 +193,8 @@ def main() -> None:
     ap.add_argument("--max-keypoints", type=int, default=1024, help="learned seeds' keypoint budget")
     ap.add_argument("--hybrid-min", type=int, default=100, help="sift+<learned>: learned matching on pairs "
                     "with fewer SIFT matches")
+    ap.add_argument("--hybrid-all", action="store_true", help="sift+<learned>: learned matching on every pair "
+                    "(the union; auto on a GPU)")
     ap.add_argument("--window", type=int, default=1, help="learned seeds' sequential window")
     ap.add_argument("--long-gaps", type=lambda s: [int(v) for v in s.split(",")], default=[2, 4, 7, 10, 15, 20])
     ap.add_argument("--same-graph", action="store_true", help="also give SIFT the learned seeds' pair graph")

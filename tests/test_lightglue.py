@@ -226,6 +226,12 @@ def test_hybrid_adds_learned_matches_on_weak_sift_pairs(sim_clip):
             assert (extra[:, 0] >= len(sift.keypoints[a])).all() and (extra[:, 1] >= len(sift.keypoints[b])).all()
             assert (extra[:, 0] < len(g.keypoints[a])).all() and (extra[:, 1] < len(g.keypoints[b])).all()
     assert all(np.array_equal(g.keypoints[i][:len(sift.keypoints[i])], sift.keypoints[i]) for i in range(8))
+    # the union (auto on a GPU): learned matches on every pair
+    union = make_matcher(SfmConfig(matcher="sift+aliked-lightglue", hybrid_all_pairs=True,
+                                   lightglue_max_keypoints=256))
+    gu = match_clip(union, frames, masks, pairs, 2.0)
+    assert union.weak_pairs == len(pairs)
+    assert all(len(gu.matches[p]) > len(sift.matches[p]) + 30 for p in range(len(pairs)))
 
 
 def test_cache_removed_after_the_shard_unless_kept(sim_clip, tmp_path):
@@ -270,7 +276,8 @@ def test_auto_choice_per_device_and_doctor(monkeypatch):
     assert cpu.matcher == cfg.auto_cpu_matcher == "sift+aliked-lightglue" and cpu.window == cfg.window
     assert cpu.lightglue_max_keypoints == cfg.auto_cpu_max_keypoints and "CPU" in why
     gpu, why = choose_matcher(cfg, "cuda")
-    assert gpu.matcher == "aliked-lightglue" and gpu.window == cfg.window and "GPU" in why
+    assert gpu.matcher == "sift+aliked-lightglue" and gpu.hybrid_all_pairs and not cpu.hybrid_all_pairs
+    assert gpu.window == cfg.window and "GPU" in why
     assert choose_matcher(replace(cfg, matcher="sift"), "cuda")[0].matcher == "sift"
     monkeypatch.delenv(WEIGHTS_ENV, raising=False)
     r = CliRunner().invoke(app, ["doctor", "--json"])

@@ -50,7 +50,9 @@ class SfmConfig:
     lightglue_max_side: int = 640         # frames larger than this are resized for the networks
     lightglue_batch: int = 8              # frames / pairs per forward pass on a GPU (CPU: 1)
     # sift+<learned>: SIFT on every pair, the learned matcher on pairs where SIFT keeps fewer matches
+    # (or, with hybrid_all_pairs, on every pair: the union of both seeds)
     hybrid_min_sift_matches: int = 100
+    hybrid_all_pairs: bool = False
     # auto on a CPU (docs/sfm.md, "Choosing the seed"): this matcher, with this keypoint budget
     auto_cpu_matcher: str = "sift+aliked-lightglue"
     auto_cpu_max_keypoints: int = 1024

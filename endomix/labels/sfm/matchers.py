@@ -136,12 +136,14 @@ class HybridMatcher:
     between the two detectors' keypoints; COLMAP's incremental mapping links them through frames.
     """
 
-    def __init__(self, sift: SiftMatcher, learned, min_matches: int = 100):
+    def __init__(self, sift: SiftMatcher, learned, min_matches: int = 100, all_pairs: bool = False):
         self.sift = sift
         self.learned = learned
         self.min_matches = int(min_matches)
+        self.all_pairs = bool(all_pairs)
         self.name = f"sift+{learned.name}"
-        self.config = {"hybrid_min_sift_matches": self.min_matches, "learned": learned.config}
+        self.config = {"hybrid_min_sift_matches": self.min_matches, "hybrid_all_pairs": self.all_pairs,
+                       "learned": learned.config}
         self.weak_pairs = 0
 
     def keypoint_graph(self, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray],
@@ -150,10 +152,11 @@ class HybridMatcher:
         from endomix.labels.sfm.keypoints import KeypointGraph
 
         g = self.sift.keypoint_graph(frames, masks, pairs)
-        weak = np.array([p for p, m in enumerate(g.matches) if len(m) < self.min_matches], np.int64)
+        weak = np.array([p for p, m in enumerate(g.matches) if self.all_pairs or len(m) < self.min_matches],
+                        np.int64)
         self.weak_pairs = int(len(weak))
-        log.info("%d of %d pairs have fewer than %d SIFT matches: adding %s matches there", len(weak),
-                 len(g.pairs), self.min_matches, self.learned.name)
+        log.info("%d of %d pairs get %s matches too (%s)", len(weak), len(g.pairs), self.learned.name,
+                 "every pair" if self.all_pairs else f"fewer than {self.min_matches} SIFT matches")
         if len(weak) == 0:
             return g
         lg = self.learned.keypoint_graph(frames, masks, g.pairs[weak])
@@ -169,13 +172,14 @@ class HybridMatcher:
         return KeypointGraph(keypoints, g.pairs, matches, scores)
 
 
-AUTO_GPU_MATCHER = "aliked-lightglue"
+AUTO_GPU_MATCHER = "sift+aliked-lightglue"
 
 
 def choose_matcher(cfg: SfmConfig, device: str) -> tuple[SfmConfig, str]:
     """Resolve ``matcher = "auto"`` for ``device`` (``cpu`` or ``cuda``): the config to run and why.
 
-    On a GPU: ``aliked-lightglue`` with the recipe's pair graph and keypoint budget. On a CPU:
+    On a GPU: ``sift+aliked-lightglue`` with ``hybrid_all_pairs`` (the union of SIFT's and ALIKED's
+    matches on every pair) with the recipe's pair graph and keypoint budget. On a CPU:
     ``auto_cpu_matcher`` (``sift+aliked-lightglue``: SIFT everywhere, the learned matcher only on the
     pairs where SIFT is weak) with ``auto_cpu_max_keypoints``; the measurements behind both are in
     docs/sfm.md. Any other matcher is returned unchanged.
@@ -185,8 +189,9 @@ def choose_matcher(cfg: SfmConfig, device: str) -> tuple[SfmConfig, str]:
     if cfg.matcher != "auto":
         return cfg, f"{cfg.matcher} (set by the recipe or --matcher)"
     if device == "cuda":
-        return (replace(cfg, matcher=AUTO_GPU_MATCHER),
-                f"auto on a GPU: {AUTO_GPU_MATCHER}, {cfg.lightglue_max_keypoints} keypoints, full pair graph")
+        return (replace(cfg, matcher=AUTO_GPU_MATCHER, hybrid_all_pairs=True),
+                f"auto on a GPU: {AUTO_GPU_MATCHER} on every pair (SIFT's and ALIKED's matches), "
+                f"{cfg.lightglue_max_keypoints} learned keypoints")
     if cfg.auto_cpu_matcher == "sift":
         return replace(cfg, matcher="sift"), "auto on a CPU: sift (auto_cpu_matcher)"
     out = replace(cfg, matcher=cfg.auto_cpu_matcher, lightglue_max_keypoints=cfg.auto_cpu_max_keypoints)
@@ -209,7 +214,8 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
         from endomix.labels.sfm.lightglue import LightGlueMatcher
 
         learned = LightGlueMatcher.from_config(replace(cfg, matcher=cfg.matcher.split("+")[1]), device)
-        return HybridMatcher(make_matcher(replace(cfg, matcher="sift")), learned, cfg.hybrid_min_sift_matches)
+        return HybridMatcher(make_matcher(replace(cfg, matcher="sift")), learned, cfg.hybrid_min_sift_matches,
+                             cfg.hybrid_all_pairs)
     if cfg.matcher == "sift":
         return SiftMatcher(cfg.sift_contrast, cfg.sift_max_keypoints, cfg.sift_ratio, cfg.sift_mutual,
                            cfg.mask_erode_px)
