@@ -81,6 +81,43 @@ class SiftFlannMatcher:
                            {"n_keypoints": int(len(k0))})
 
 
+class IdentityMatcher:
+    """The trivial matcher that says nothing moved: ``x_t = x_s`` (in model-input pixels).
+
+    Its matches are a grid (every ``stride`` model-input px, inside the source FOV eroded by 2 px and
+    the target FOV); it is dense: :meth:`predict` returns the source points themselves (rescaled to the
+    target image). A real matcher is only good where it beats this row.
+    """
+
+    name = "identity"
+    dense = True
+
+    def __init__(self, size: int = 384, stride: int = 8):
+        self.size = size
+        self.input_size = size
+        self.stride = stride
+
+    def match(self, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> MatchResult:
+        """Grid matches ``x_t = x_s``; coordinates in the original images."""
+        _, m0 = resize_pair_input(img0, mask0, self.size)
+        _, m1 = resize_pair_input(img1, mask1, self.size)
+        g = np.arange(self.stride // 2, self.size, self.stride, dtype=np.float32)
+        xy = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+        xy = xy[inside_mask(erode_mask(m0, 2), xy) & inside_mask(m1, xy)]
+        return MatchResult(_to_original(xy, self.size, img0.shape), _to_original(xy, self.size, img1.shape),
+                           np.ones(len(xy), np.float32), None, (img0.shape[1], img0.shape[0]),
+                           (img1.shape[1], img1.shape[0]), self.name, {"size": self.size, "stride": self.stride},
+                           {"n_keypoints": int(len(xy))})
+
+    def predict(self, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray,
+                xy0: np.ndarray) -> np.ndarray:
+        """The source points, moved to the same model-input position in image 1 (original pixels)."""
+        h0, w0 = img0.shape[:2]
+        h1, w1 = img1.shape[:2]
+        xy = scale_points(np.asarray(xy0, np.float64), self.size / w0, self.size / h0)
+        return scale_points(xy, w1 / self.size, h1 / self.size).astype(np.float32)
+
+
 class LoftrBaseline:
     """kornia LoFTR through :mod:`endomix.labels.sfm.loftr` (weights found as build-sfm finds them).
 

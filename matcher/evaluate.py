@@ -12,7 +12,32 @@ Metrics, by what the data holds (definitions in docs/evaluation.md):
   pixels that the homography estimated from the matches sends within t px of where the true one does;
 - motion-direction labels: MDPA, the share of pairs whose direction predicted from the matches
   (:func:`predict_direction`) equals the label;
-- speed: FPS (pairs per second of matching) and FPS per 1K matches (FPS x N_pt / 1000).
+- speed: FPS (pairs per second of matching) and FPS per 1K matches (FPS x N_pt / 1000);
+- against ground truth (:mod:`matcher.groundtruth`, :mod:`matcher.gt_metrics`), on every pair that has
+  it (``--data`` shards with homographies or labels, ``--depth`` sequences with depth and poses):
+  precision ``P@1/3/5`` (model-input px), ``correct@3``, ``coverage`` (cells of 16 px), ``unscored``
+  (percent of matches without ground truth), relative pose ``AUC@5/10/20`` (LoFTR's definition), PCK
+  for every method; per gap bucket as well. The ``identity`` row (x_t = x_s) is added by
+  :func:`build_methods` unless ``EvalConfig.identity`` is false.
+
+Python API (stable; ``endomix eval --json`` prints the same keys)::
+
+    from matcher.evaluate import EvalConfig, build_methods, evaluate
+    cfg = EvalConfig(input_size=384)                     # all fields: docs/evaluation.md
+    methods = build_methods(cfg, checkpoints=["best.pt"], sift=True)   # + identity row
+    rep = evaluate(methods, cfg, datasets=["data/bladder-sfm"], depth=["sim/bronchus9"],
+                   sequences=[], motion=[], png=None)
+    rep.rows      # one dict per method: "method", "pairs", "N_pt", "N_inlier", "KR", "P@1", "P@3", "P@5",
+                  # "correct@3", "coverage", "unscored", "AUC@5", "AUC@10", "AUC@20", "PCK@5/10/20",
+                  # "HEA@3/5", "MDPA", "FPS", "FPS/1K" (those the data allows, in rep.columns; None = n/a)
+    rep.buckets   # one dict per method and gap bucket: "method", "gap" ("1-5", ..., "synthetic"),
+                  # "gt_pairs", the ground-truth columns, "N_pt", "KR" (keys in rep.bucket_columns)
+    rep.details[name]["pairs"]   # every ground-truth pair: source, pair, gap, bucket, kind, domain,
+                                 # N_pt, N_inlier, scored, P@t, correct, coverage, pose_error (deg)
+    rep.data["no_ground_truth"]  # the columns measured without ground truth
+
+A method is any object with ``name``, ``dense`` and ``match(img0, img1, mask0, mask1) -> MatchResult``
+(original pixels); dense ones also ``predict(img0, img1, mask0, mask1, xy0) -> (N, 2)``.
 """
 
 from __future__ import annotations
@@ -80,6 +105,21 @@ class EvalConfig:
     warmup: bool = True  # one untimed match per method before timing
     device: str = "auto"
     seed: int = 0
+    # Metrics against ground truth (matcher.gt_metrics; docs/evaluation.md).
+    precision_thresholds: tuple[float, ...] = (1.0, 3.0, 5.0)  # model-input px
+    correct_threshold: float = 3.0  # correct@3 and coverage
+    coverage_cell: float = 16.0  # model-input px (a 24 x 24 grid at 384)
+    pose_thresholds: tuple[float, ...] = (5.0, 10.0, 20.0)  # degrees
+    pose_ransac_threshold: float = 1.0  # px in the original images, for cv2.findEssentialMat
+    pose_ransac_confidence: float = 0.99999  # LoFTR's
+    gap_buckets: tuple[tuple[int, int], ...] = ((1, 5), (6, 10), (11, 20), (21, 40))
+    depth_format: str = "generic"  # reader of --depth folders (simulate writes generic)
+    depth_pairs_per_bucket: int = 8  # --depth: evenly spaced pairs per gap bucket per sequence; 0 = all
+    label_max_edge: float = 32.0  # model-input px: longest Delaunay edge the label field is trusted over
+    identity: bool = True  # the identity row (x_t = x_s) in every table
+    identity_stride: int = 8
+    png_pairs: int = 2  # --png: this many pairs per source and method
+    png_max_lines: int = 300
     match: MatchConfig = field(default_factory=MatchConfig)
 
     def validate(self) -> None:
@@ -88,8 +128,13 @@ class EvalConfig:
             raise InputError(f"input_size must be a multiple of 32 (e.g. 384), got {self.input_size}")
         if self.max_gap < 1 or self.max_pairs < 0 or self.pck_max_points < 0:
             raise InputError("max_gap must be >= 1; max_pairs and pck_max_points >= 0")
-        if self.ransac_threshold <= 0 or self.hea_ransac_threshold <= 0:
+        if self.ransac_threshold <= 0 or self.hea_ransac_threshold <= 0 or self.pose_ransac_threshold <= 0:
             raise InputError("RANSAC thresholds must be > 0 px")
+        for lo, hi in self.gap_buckets:
+            if not 1 <= lo <= hi:
+                raise InputError(f"gap bucket [{lo}, {hi}]: need 1 <= low <= high (frames)")
+        if self.coverage_cell <= 0 or self.label_max_edge <= 0 or self.identity_stride < 1:
+            raise InputError("coverage_cell and label_max_edge must be > 0 px, identity_stride >= 1")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -335,6 +380,10 @@ def build_methods(cfg: EvalConfig, checkpoints: Sequence[str | Path] = (), rando
                                      cfg.loftr_min_conf, cfg.loftr_download, cfg.seed))
     if not methods:
         raise InputError("no method to evaluate: pass --checkpoint CKPT (repeatable), --sift and/or --loftr")
+    if cfg.identity:
+        from matcher.baselines import IdentityMatcher
+
+        methods.append(IdentityMatcher(cfg.input_size, cfg.identity_stride))
     return methods
 
 
@@ -352,11 +401,31 @@ class _Acc:
     kr: list[float] = field(default_factory=list)
     hea: list[dict[str, float]] = field(default_factory=list)
     mdpa: list[bool] = field(default_factory=list)
-    pck: Any = None
+    pck: dict[str, np.ndarray] = field(default_factory=dict)  # domain -> [points, hits at each threshold]
+    gt: list[dict[str, Any]] = field(default_factory=list)  # one record per ground-truth pair
     time_s: float = 0.0
     timed_pairs: int = 0
     timed_matches: int = 0
     details: dict[str, Any] = field(default_factory=dict)
+
+    def add_pck(self, domain: str, err: np.ndarray, thresholds: Sequence[float]) -> None:
+        e = err[np.isfinite(err)]
+        row = np.array([len(e)] + [float((e <= t).sum()) for t in thresholds], np.float64)
+        self.pck[domain] = self.pck.get(domain, np.zeros_like(row)) + row
+
+    def pck_summary(self, thresholds: Sequence[float]) -> dict[str, dict[str, float]] | None:
+        """Per domain and 'mean' (macro average over domains): PCK in percent and the point count."""
+        out: dict[str, dict[str, float]] = {}
+        for d, row in sorted(self.pck.items()):
+            if row[0] > 0:
+                out[d] = {**{f"pck@{t:g}": 100.0 * row[1 + j] / row[0] for j, t in enumerate(thresholds)},
+                          "points": float(row[0])}
+        if not out:
+            return None
+        keys = [f"pck@{t:g}" for t in thresholds]
+        out["mean"] = {**{k: float(np.mean([r[k] for r in out.values()])) for k in keys},
+                       "points": float(sum(r["points"] for r in out.values()))}
+        return out
 
 
 def _subset(n: int, max_n: int) -> np.ndarray:
@@ -384,6 +453,76 @@ class _Timer:
         return r
 
 
+def gap_bucket(gap: int | None, buckets: Sequence[tuple[int, int]]) -> str:
+    """The bucket label of a frame gap: "1-5", ...; "synthetic" without a gap; "other" outside all."""
+    if gap is None:
+        return "synthetic"
+    for lo, hi in buckets:
+        if lo <= abs(gap) <= hi:
+            return f"{lo}-{hi}"
+    return "other"
+
+
+def _paper_counts(r: MatchResult, cfg: EvalConfig) -> tuple[int, int]:
+    inl = ransac_inliers(r.xy0, r.xy1, "fundamental", cfg.ransac_threshold, cfg.ransac_confidence,
+                         cfg.ransac_max_iters)
+    return len(r), int(inl.sum())
+
+
+def _score_truth(m: Any, timer: _Timer, acc: _Acc, truth: Any, img0: np.ndarray, img1: np.ndarray,
+                 cfg: EvalConfig, meta: dict[str, Any], shared: np.ndarray, labels: np.ndarray,
+                 png: Path | None) -> None:
+    """Match one ground-truth pair with one method and add its record (and PCK) to ``acc``."""
+    from matcher.gt_metrics import coverage, match_errors, pose_error, precision
+
+    size = cfg.input_size
+    r = timer(img0, img1, truth.mask_s, truth.mask_t)
+    err = match_errors(truth, r.xy0, r.xy1, size)
+    scored = np.isfinite(err)
+    npt, ninl = _paper_counts(r, cfg)
+    acc.npt.append(npt)
+    acc.ninl.append(ninl)
+    acc.kr.append(keep_ratio(ninl, npt))
+    rec = {**meta, "N_pt": npt, "N_inlier": ninl, "scored": int(scored.sum()),
+           **precision(err, cfg.precision_thresholds),
+           "correct": int((err[scored] <= cfg.correct_threshold).sum()),
+           "coverage": coverage(truth, r.xy0, err, size, cfg.coverage_cell, cfg.correct_threshold, shared),
+           "pose_error": (pose_error(truth, r.xy0, r.xy1, cfg.pose_ransac_threshold, cfg.pose_ransac_confidence)
+                          if truth.has_pose else None)}
+    acc.gt.append(rec)
+    if truth.kind == "homography":  # HEA from the same matches
+        H = estimate_homography(r.xy0, r.xy1, cfg.hea_ransac_threshold, cfg.ransac_max_iters, cfg.ransac_confidence)
+        acc.hea.append(homography_accuracy(H, np.asarray(truth.H), truth.mask_s, cfg.hea_thresholds))
+    # PCK: dense methods predict the labelled points; keypoint methods are scored at their own points.
+    if getattr(m, "dense", False):
+        if len(labels):
+            pred = m.predict(img0, img1, truth.mask_s, truth.mask_t, labels[:, :2])
+            h, w = truth.mask_t.shape
+            d = (pred.astype(np.float64) - labels[:, 2:]) * np.array([size / w, size / h])
+            acc.add_pck(meta["domain"], np.linalg.norm(d, axis=1), cfg.pck_thresholds)
+    else:
+        acc.add_pck(meta["domain"], err, cfg.pck_thresholds)
+    if png is not None:
+        from matcher.inference import draw_matches, save_png
+
+        title = f"{m.name}: {meta['pair']} (gap {meta['gap'] if meta['gap'] is not None else '-'})"
+        safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in f"{m.name}__{meta['pair']}")
+        save_png(png / f"{safe}.png", draw_matches(img0, img1, r, cfg.png_max_lines, title, err,
+                                                    cfg.correct_threshold))
+
+
+def _eval_truth_pair(truth: Any, img0: np.ndarray, img1: np.ndarray, meta: dict[str, Any], methods: list[Any],
+                     timers: list[_Timer], accs: list[_Acc], cfg: EvalConfig, png: Path | None) -> None:
+    from matcher.gt_metrics import shared_cells
+
+    h, w = truth.mask_s.shape
+    shared = shared_cells(truth, cfg.input_size, cfg.coverage_cell)
+    labels = truth.label_points(cfg.pck_max_points, 4.0 * min(w, h) / cfg.input_size)
+    meta = {**meta, "bucket": gap_bucket(meta["gap"], cfg.gap_buckets), "shared_cells": int(len(shared))}
+    for m, timer, acc in zip(methods, timers, accs, strict=True):
+        _score_truth(m, timer, acc, truth, img0, img1, cfg, meta, shared, labels, png)
+
+
 def _eval_sequence(folder: Path, methods: list[Any], timers: list[_Timer], accs: list[_Acc], cfg: EvalConfig
                    ) -> None:
     paths = sequence_images(folder)
@@ -394,11 +533,9 @@ def _eval_sequence(folder: Path, methods: list[Any], timers: list[_Timer], accs:
     for mi, (m, timer, acc) in enumerate(zip(methods, timers, accs, strict=True)):
         npt, ninl = [], []
         for a, b in progress(pairs, desc=f"{m.name} {folder.name}", total=len(pairs)):
-            r = timer(imgs[a], imgs[b], masks[a], masks[b])
-            inl = ransac_inliers(r.xy0, r.xy1, "fundamental", cfg.ransac_threshold, cfg.ransac_confidence,
-                                 cfg.ransac_max_iters)
-            npt.append(len(r))
-            ninl.append(int(inl.sum()))
+            n, k = _paper_counts(timer(imgs[a], imgs[b], masks[a], masks[b]), cfg)
+            npt.append(n)
+            ninl.append(k)
         acc.npt += npt
         acc.ninl += ninl
         acc.kr += [keep_ratio(i, n) for i, n in zip(ninl, npt, strict=True)]
@@ -409,44 +546,94 @@ def _eval_sequence(folder: Path, methods: list[Any], timers: list[_Timer], accs:
         log.debug("%s on %s: %d pairs, N_pt %.1f", methods[mi].name, folder, len(pairs), np.mean(npt))
 
 
-def _eval_dataset(dataset: Path, methods: list[Any], timers: list[_Timer], accs: list[_Acc], cfg: EvalConfig
-                  ) -> dict[str, int]:
+def _shard_truth(s: Any, cfg: EvalConfig) -> Any:
+    """The ground truth of one shard pair: its homography, else its label field (None: no labels)."""
+    from endomix.geometry import relative_pose
+    from matcher.groundtruth import PairTruth
+
+    h, w = s.mask_s.shape
+    pose = {}
+    if s.K_s is not None and s.K_t is not None and s.pose_s is not None and s.pose_t is not None:
+        pose = {"K_s": np.asarray(s.K_s), "K_t": np.asarray(s.K_t),
+                "T_ts": relative_pose(np.asarray(s.pose_s), np.asarray(s.pose_t))}
+    gap = None
+    if s.label_type != "synthetic":
+        gap = (s.frame_ids[1] - s.frame_ids[0]) if s.frame_ids is not None else s.frames[1] - s.frames[0]
+    common = {"mask_s": s.mask_s, "mask_t": s.mask_t, "corr": s.corr if len(s.corr) else None, "frame_gap": gap,
+              "max_edge": cfg.label_max_edge * min(w, h) / cfg.input_size, **pose}
+    if s.homography is not None:
+        return PairTruth("homography", H=np.asarray(s.homography), **common)
+    if len(s.corr) >= 3:
+        return PairTruth("labels", **common)
+    return None
+
+
+def _eval_dataset(dataset: Path, methods: list[Any], timers: list[_Timer], accs: list[_Acc], cfg: EvalConfig,
+                  png: Path | None) -> dict[str, int]:
     from endomix.shards import ShardDataset
-    from matcher.metrics import PCKAccumulator, point_errors
 
     ds = ShardDataset(dataset)
     try:
         idx = _subset(len(ds), cfg.max_pairs)
-        names = ds.domains
-        counts = {"pairs": len(idx), "labelled": 0, "homography": 0}
-        for acc in accs:
-            if acc.pck is None:
-                acc.pck = PCKAccumulator(names, cfg.pck_thresholds)
-        for i in progress(idx, desc=f"eval {dataset.name}", total=len(idx)):
+        counts = {"pairs": len(idx), "labelled": 0, "homography": 0, "pose": 0}
+        for k, i in enumerate(progress(idx, desc=f"eval {dataset.name}", total=len(idx))):
             s = ds[int(i)]
-            corr = s.corr[_subset(len(s.corr), cfg.pck_max_points)] if len(s.corr) else s.corr
-            counts["labelled"] += int(len(corr) > 0)
+            counts["labelled"] += int(len(s.corr) > 0)
             counts["homography"] += int(s.homography is not None)
-            for m, timer, acc in zip(methods, timers, accs, strict=True):
-                if getattr(m, "dense", False) and len(corr):
-                    pred = m.predict(s.image_s, s.image_t, s.mask_s, s.mask_t, corr[:, :2])
-                    # Errors in model-input pixels, as in training validation (matcher.metrics).
-                    k = m.input_size
-                    h, w = s.image_t.shape[:2]
-                    p_in = scale_points(pred, k / w, k / h)
-                    g_in = scale_points(corr[:, 2:], k / w, k / h)
-                    err = point_errors(torch.from_numpy(p_in)[None], torch.from_numpy(g_in)[None])
-                    dom = torch.tensor([names.index(s.domain)])
-                    acc.pck.add(err, torch.ones_like(err, dtype=torch.bool), dom)
-                if s.homography is not None:
-                    r = timer(s.image_s, s.image_t, s.mask_s, s.mask_t)
-                    H = estimate_homography(r.xy0, r.xy1, cfg.hea_ransac_threshold, cfg.ransac_max_iters,
-                                            cfg.ransac_confidence)
-                    acc.hea.append(homography_accuracy(H, np.asarray(s.homography), s.mask_s,
-                                                       cfg.hea_thresholds))
+            truth = _shard_truth(s, cfg)
+            if truth is None:
+                continue
+            counts["pose"] += int(truth.has_pose)
+            meta = {"source": str(dataset), "pair": f"{s.clip_id}:{s.frames[0]}-{s.frames[1]}",
+                    "gap": truth.frame_gap, "kind": truth.kind, "domain": s.domain}
+            _eval_truth_pair(truth, s.image_s, s.image_t, meta, methods, timers, accs, cfg,
+                             png if (png is not None and k < cfg.png_pairs) else None)
     finally:
         ds.close()
     return counts
+
+
+def depth_pairs(n_frames: int, cfg: EvalConfig) -> list[tuple[int, int]]:
+    """Pairs (s, t) of a depth sequence: per gap bucket, ``depth_pairs_per_bucket`` evenly spaced ones."""
+    out: list[tuple[int, int]] = []
+    for lo, hi in cfg.gap_buckets:
+        cand = [(a, b) for a in range(n_frames) for b in range(a + lo, min(n_frames, a + hi + 1))]
+        out += [cand[i] for i in _subset(len(cand), cfg.depth_pairs_per_bucket)]
+    return out
+
+
+def _eval_depth(folder: Path, methods: list[Any], timers: list[_Timer], accs: list[_Acc], cfg: EvalConfig,
+                png: Path | None) -> int:
+    from endomix.geometry import relative_pose
+    from endomix.labels.readers import get_reader
+    from matcher.groundtruth import PairTruth
+
+    seq = get_reader(cfg.depth_format)(Path(folder))
+    pairs = depth_pairs(seq.n_frames, cfg)
+    if not pairs:
+        raise InputError(f"{folder}: {seq.n_frames} frames give no pair in the gap buckets {cfg.gap_buckets}")
+    frames: dict[int, np.ndarray] = {}
+    depths: dict[int, np.ndarray] = {}
+
+    def get(i: int) -> tuple[np.ndarray, np.ndarray]:
+        if i not in frames:
+            frames[i] = seq.read_frame(i)
+            depths[i] = np.asarray(seq.read_depth(i), np.float64)
+        return frames[i], depths[i]
+
+    shown: dict[str, int] = {}
+    for s, t in progress(pairs, desc=f"eval {Path(folder).name}", total=len(pairs)):
+        (im_s, d_s), (im_t, d_t) = get(s), get(t)
+        truth = PairTruth("depth", mask_s=seq.fov_mask, mask_t=seq.fov_mask, depth_s=d_s, depth_t=d_t,
+                          K_s=seq.K, K_t=seq.K, T_ts=relative_pose(seq.cam_from_world[s], seq.cam_from_world[t]),
+                          frame_gap=t - s)
+        bucket = gap_bucket(t - s, cfg.gap_buckets)
+        shown[bucket] = shown.get(bucket, 0) + 1
+        meta = {"source": str(folder), "pair": f"{seq.name}:{s}-{t}", "gap": t - s, "kind": "depth",
+                "domain": f"depth:{seq.name}"}
+        _eval_truth_pair(truth, im_s, im_t, meta, methods, timers, accs, cfg,
+                         png if (png is not None and shown[bucket] <= cfg.png_pairs) else None)
+    return len(pairs)
 
 
 def _eval_motion(label_file: Path, methods: list[Any], timers: list[_Timer], accs: list[_Acc], cfg: EvalConfig
@@ -468,40 +655,80 @@ def _eval_motion(label_file: Path, methods: list[Any], timers: list[_Timer], acc
     return len(items)
 
 
+def gt_summary(records: Sequence[dict[str, Any]], cfg: EvalConfig) -> dict[str, Any]:
+    """Ground-truth metrics over pair records: precision, correct@t, coverage, unscored share, pose AUC."""
+    from matcher.gt_metrics import pose_auc
+
+    out: dict[str, Any] = {"gt_pairs": len(records)}
+    for t in cfg.precision_thresholds:
+        out[f"P@{t:g}"] = float(np.mean([r[f"P@{t:g}"] for r in records])) if records else None
+    out[f"correct@{cfg.correct_threshold:g}"] = float(np.mean([r["correct"] for r in records])) if records else None
+    cov = [r["coverage"] for r in records if r["coverage"] is not None]
+    out["coverage"] = float(np.mean(cov)) if cov else None
+    n_all = sum(r["N_pt"] for r in records)
+    out["unscored"] = 100.0 * (n_all - sum(r["scored"] for r in records)) / n_all if n_all else None
+    poses = [r["pose_error"] for r in records if r["pose_error"] is not None]
+    out["pose_pairs"] = len(poses)
+    for k, v in pose_auc(poses, cfg.pose_thresholds).items():
+        out[k] = v if poses else None
+    return out
+
+
 @dataclass
 class EvalReport:
-    """Rows of the table (one per method; metrics absent from the data are left out, sparse methods get
-    None for PCK) and per-method details."""
+    """The table: ``rows`` (one per method, ``columns`` in order; None = the method or data cannot give
+    it) and ``buckets`` (one row per method and gap bucket, ``bucket_columns``), per-method details
+    (``details[name]["pairs"]`` holds every ground-truth pair record), the data and the config."""
 
     rows: list[dict[str, Any]]
     columns: list[str]
     details: dict[str, Any]
     data: dict[str, Any]
     config: dict[str, Any]
+    buckets: list[dict[str, Any]] = field(default_factory=list)
+    bucket_columns: list[str] = field(default_factory=list)
+
+
+#: Columns measured without ground truth (the paper's protocol: RANSAC self-consistency, speed).
+NO_GROUND_TRUTH = ("pairs", "N_pt", "N_inlier", "KR", "FPS", "FPS/1K")
 
 
 def evaluate(methods: list[Any], cfg: EvalConfig, sequences: Sequence[str | Path] = (),
-             datasets: Sequence[str | Path] = (), motion: Sequence[str | Path] = ()) -> EvalReport:
-    """Run every method on every data source and return the table."""
-    if not (sequences or datasets or motion):
-        raise InputError("nothing to evaluate on: pass --sequence DIR, --data DATASET and/or --motion LABELS")
+             datasets: Sequence[str | Path] = (), motion: Sequence[str | Path] = (),
+             depth: Sequence[str | Path] = (), png: str | Path | None = None) -> EvalReport:
+    """Run every method on every data source and return the table (see the module docstring)."""
+    if not (sequences or datasets or motion or depth):
+        raise InputError("nothing to evaluate on: pass --sequence DIR, --data DATASET, --depth DIR "
+                         "and/or --motion LABELS")
+    png_dir = Path(png) if png is not None else None
     accs = [_Acc() for _ in methods]
     timers = [_Timer(m, a, cfg.warmup) for m, a in zip(methods, accs, strict=True)]
-    data: dict[str, Any] = {"sequences": [], "datasets": {}, "motion": {}}
+    data: dict[str, Any] = {"sequences": [], "datasets": {}, "motion": {}, "depth": {}}
     for folder in sequences:
         _eval_sequence(Path(folder), methods, timers, accs, cfg)
         data["sequences"].append(str(folder))
-    has_pck = has_hea = False
+    has_hea = False
     for d in datasets:
-        counts = _eval_dataset(Path(d), methods, timers, accs, cfg)
+        counts = _eval_dataset(Path(d), methods, timers, accs, cfg, png_dir)
         data["datasets"][str(d)] = counts
-        has_pck |= counts["labelled"] > 0
         has_hea |= counts["homography"] > 0
+    for f in depth:
+        data["depth"][str(f)] = _eval_depth(Path(f), methods, timers, accs, cfg, png_dir)
     for f in motion:
         data["motion"][str(f)] = _eval_motion(Path(f), methods, timers, accs, cfg)
+    has_gt = any(acc.gt for acc in accs)
+    has_pose = any(r["pose_error"] is not None for acc in accs for r in acc.gt)
+    has_pck = any(acc.pck for acc in accs)
+    gt_cols = []
+    if has_gt:
+        gt_cols += [f"P@{t:g}" for t in cfg.precision_thresholds]
+        gt_cols += [f"correct@{cfg.correct_threshold:g}", "coverage", "unscored"]
+    if has_pose:
+        gt_cols += [f"AUC@{t:g}" for t in cfg.pose_thresholds]
     columns = ["method"]
-    if sequences:
+    if sequences or has_gt:
         columns += ["pairs", "N_pt", "N_inlier", "KR"]
+    columns += gt_cols
     if has_pck:
         columns += [f"PCK@{t:g}" for t in cfg.pck_thresholds]
     if has_hea:
@@ -509,18 +736,30 @@ def evaluate(methods: list[Any], cfg: EvalConfig, sequences: Sequence[str | Path
     if motion:
         columns += ["MDPA"]
     columns += ["FPS", "FPS/1K"]
-    rows, details = [], {}
+    rows, details, buckets = [], {}, []
+    bucket_columns = ["method", "gap", "gt_pairs", *gt_cols, "N_pt", "KR"]
     for m, acc in zip(methods, accs, strict=True):
         row: dict[str, Any] = {"method": m.name}
-        if sequences:
+        if sequences or has_gt:
             row.update(pairs=len(acc.npt), N_pt=float(np.mean(acc.npt)) if acc.npt else 0.0,
                        N_inlier=float(np.mean(acc.ninl)) if acc.ninl else 0.0,
                        KR=float(np.mean(acc.kr)) if acc.kr else 0.0)
+        if has_gt:
+            summary = gt_summary(acc.gt, cfg)
+            row.update({c: summary.get(c) for c in gt_cols})
+            order = [gap_bucket(lo, cfg.gap_buckets) for lo, _ in cfg.gap_buckets] + ["other", "synthetic"]
+            for b in order:
+                recs = [r for r in acc.gt if r["bucket"] == b]
+                if recs:
+                    bs = gt_summary(recs, cfg)
+                    buckets.append({"method": m.name, "gap": b, "gt_pairs": len(recs),
+                                    **{c: bs.get(c) for c in gt_cols},
+                                    "N_pt": float(np.mean([r["N_pt"] for r in recs])),
+                                    "KR": float(np.mean([keep_ratio(r["N_inlier"], r["N_pt"]) for r in recs]))})
+        pck = acc.pck_summary(cfg.pck_thresholds)
         if has_pck:
-            summary = acc.pck.summary().get("mean") if acc.pck is not None else None
             for t in cfg.pck_thresholds:
-                dense = summary and getattr(m, "dense", False)
-                row[f"PCK@{t:g}"] = summary[f"pck@{t:g}"] if dense else None
+                row[f"PCK@{t:g}"] = pck["mean"][f"pck@{t:g}"] if pck else None
         if has_hea:
             for t in cfg.hea_thresholds:
                 row[f"HEA@{t:g}"] = float(np.mean([h[f"HEA@{t:g}"] for h in acc.hea])) if acc.hea else 0.0
@@ -532,7 +771,8 @@ def evaluate(methods: list[Any], cfg: EvalConfig, sequences: Sequence[str | Path
         row["FPS/1K"] = fps * mean_matches / 1000.0
         rows.append(row)
         details[m.name] = {**acc.details, "timed_pairs": acc.timed_pairs, "time_s": acc.time_s,
-                           "mean_matches": mean_matches,
-                           "pck": (acc.pck.summary() if (acc.pck is not None and getattr(m, "dense", False))
-                                   else None)}
-    return EvalReport(rows, columns, details, data, to_dict(cfg))
+                           "mean_matches": mean_matches, "pck": pck,
+                           "pck_at": "labelled points" if getattr(m, "dense", False) else "own matches",
+                           "pairs": acc.gt}
+    data["no_ground_truth"] = [c for c in columns if c in NO_GROUND_TRUTH]
+    return EvalReport(rows, columns, details, data, to_dict(cfg), buckets, bucket_columns if buckets else [])

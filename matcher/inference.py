@@ -41,8 +41,6 @@ log = logging.getLogger(__name__)
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 #: The paper's match colour (rgb 0.1, 0.5, 0.32) and red for RANSAC-rejected matches, RGB uint8.
-INLIER_RGB = (26, 128, 82)
-OUTLIER_RGB = (220, 30, 30)
 
 
 @dataclass(frozen=True)
@@ -658,34 +656,18 @@ def load_matches(path: str | Path) -> MatchResult:
                        str(d["method"]), meta.get("config", {}), meta.get("stats", {}))
 
 
-def draw_matches(img0: np.ndarray, img1: np.ndarray, r: MatchResult, max_lines: int = 200,
-                 label: str | None = None) -> np.ndarray:
-    """The pair side by side with matches drawn: inliers green, RANSAC-rejected red (RGB uint8).
+def draw_matches(img0: np.ndarray, img1: np.ndarray, r: MatchResult, max_lines: int = 300,
+                 title: str | None = None, errors: np.ndarray | None = None, threshold: float = 3.0
+                 ) -> np.ndarray:
+    """The pair side by side under a title and a legend with counts (:func:`matcher.draw.match_figure`).
 
-    ``N_inlier/N_pt`` is written top-left in white, as in the paper's figures. At most
-    ``max_lines`` matches are drawn (an even, deterministic subset); the text counts all.
+    Lines are coloured by ground-truth correctness when ``errors`` are given, else by RANSAC when it
+    ran (``r.inliers``), else marked "not verified"; at most ``max_lines`` are drawn (said so).
     """
-    h = max(img0.shape[0], img1.shape[0])
-    canvas = np.zeros((h, img0.shape[1] + img1.shape[1], 3), np.uint8)
-    canvas[:img0.shape[0], :img0.shape[1]] = img0
-    canvas[:img1.shape[0], img0.shape[1]:] = img1
-    inl = r.inlier_mask
-    n = len(r.xy0)
-    sel = np.arange(n) if n <= max_lines else np.linspace(0, n - 1, max_lines).round().astype(np.int64)
-    # Rejected first, so inliers are drawn on top.
-    order = sel[np.argsort(inl[sel], kind="stable")]
-    off = img0.shape[1]
-    for k in order:
-        a = (int(round(float(r.xy0[k, 0]))), int(round(float(r.xy0[k, 1]))))
-        b = (int(round(float(r.xy1[k, 0]))) + off, int(round(float(r.xy1[k, 1]))))
-        cv2.line(canvas, a, b, INLIER_RGB if inl[k] else OUTLIER_RGB, 1, cv2.LINE_8)
-    text = f"{int(inl.sum())}/{n}" if label is None else label
-    scale = max(0.5, h / 500)
-    org = (8, int(24 * scale))
-    # A black outline keeps the white text readable on bright tissue.
-    cv2.putText(canvas, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 4, cv2.LINE_AA)
-    cv2.putText(canvas, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 2, cv2.LINE_AA)
-    return canvas
+    from matcher.draw import match_figure
+
+    return match_figure(img0, img1, r.xy0, r.xy1, title or r.method, inliers=r.inliers, errors=errors,
+                        threshold=threshold, max_lines=max_lines)
 
 
 def save_png(path: str | Path, rgb: np.ndarray) -> Path:
@@ -742,7 +724,11 @@ def match_files(model: torch.nn.Module, cfg: MatchConfig, images: list[Path] | N
         if out is not None:
             save_matches(out / f"{stem}.{out_format}" if sequence is not None else out, r, extra)
         if png is not None:
-            save_png(png / f"{stem}.png" if sequence is not None else png, draw_matches(imgs[a], imgs[b], r))
+            w = weights or {}
+            src = Path(w["path"]).name if "path" in w else f"{w.get('preset', '?')}, random"
+            title = f"EndoMatcher ({src}): {paths[a].name} -> {paths[b].name}"
+            save_png(png / f"{stem}.png" if sequence is not None else png,
+                     draw_matches(imgs[a], imgs[b], r, title=title))
         rows.append({"source": paths[a].name, "target": paths[b].name,
                      "N_keypoints": r.stats.get("n_keypoints", 0),
                      "N_pt": len(r), "N_inlier": r.n_inlier if r.inliers is not None else "-", "seconds": dt})

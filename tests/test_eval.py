@@ -183,10 +183,14 @@ def test_exact_predictions_score_100(hom_sets):
     rep = evaluate([Oracle(hom_sets["held"])], EvalConfig(input_size=SIZE, warmup=False),
                    datasets=[hom_sets["held"]])
     row = rep.rows[0]
-    assert rep.columns == ["method", "PCK@5", "PCK@10", "PCK@20", "HEA@3", "HEA@5", "FPS", "FPS/1K"]
+    assert rep.columns == ["method", "pairs", "N_pt", "N_inlier", "KR", "P@1", "P@3", "P@5", "correct@3",
+                           "coverage", "unscored", "PCK@5", "PCK@10", "PCK@20", "HEA@3", "HEA@5", "FPS", "FPS/1K"]
     assert row["PCK@5"] == pytest.approx(100.0)
     assert row["HEA@3"] == pytest.approx(100.0, abs=0.5)
-    assert rep.data["datasets"][str(hom_sets["held"])] == {"pairs": 4, "labelled": 4, "homography": 4}
+    assert row["P@1"] == pytest.approx(100.0) and 0.0 < row["unscored"] < 60.0  # some warp out of view
+    assert row["correct@3"] > 50 and row["coverage"] > 90.0
+    assert rep.data["datasets"][str(hom_sets["held"])] == {"pairs": 4, "labelled": 4, "homography": 4, "pose": 0}
+    assert [b["gap"] for b in rep.buckets] == ["synthetic"] and rep.buckets[0]["gt_pairs"] == 4
 
 
 # ---------------------------------------------------------------- the three methods on real data
@@ -207,24 +211,29 @@ def test_eval_cli_three_methods_on_bladder(tmp_path, shared_data, hom_sets, moti
     assert r.exit_code == 0, r.output
     lines = r.stdout.strip().splitlines()
     assert lines[0].split()[:5] == ["method", "pairs", "N_pt", "N_inlier", "KR"]
-    assert len(lines) == 2 + 3
+    assert len(lines[:lines.index("")]) == 2 + 4  # header, rule, 3 methods and the identity row
+    assert "without ground truth" in lines[-1] and "N_inlier" in lines[-1]
     rep = json.loads(out.read_text())
     rows = {row["method"]: row for row in rep["rows"]}
-    assert set(rows) == {"EndoMatcher (random-tiny)", "SIFT+FLANN", "LoFTR (random)"}
+    assert set(rows) == {"EndoMatcher (random-tiny)", "SIFT+FLANN", "LoFTR (random)", "identity"}
+    n_hom = rep["data"]["datasets"][str(hom_sets["held128"])]["homography"]
     for name, row in rows.items():
-        assert row["pairs"] == 3
+        assert row["pairs"] == 3 + n_hom  # the sequence pairs and the homography pairs
         assert 0 <= row["N_inlier"] <= row["N_pt"]
         assert 0.0 <= row["KR"] <= 100.0
         assert 0.0 <= row["HEA@3"] <= row["HEA@5"] <= 100.0
         assert 0.0 <= row["MDPA"] <= 100.0
+        assert 0.0 <= row["P@1"] <= row["P@3"] <= row["P@5"] <= 100.0
         assert row["FPS"] > 0 and row["FPS/1K"] >= 0
         seq = rep["details"][name]["sequences"][str(shared_data / "bladder-cystoscopy")]
-        assert seq["KR"] == pytest.approx(row["KR"])
+        assert seq["pairs"] == 3 and 0.0 <= seq["KR"] <= 100.0
+        if name != "LoFTR (random)":  # random LoFTR may have no scorable match: n/a
+            assert 0.0 <= row["PCK@5"] <= row["PCK@10"] <= row["PCK@20"] <= 100.0  # every method has PCK
     em = rows["EndoMatcher (random-tiny)"]
     assert em["N_pt"] > 100  # dense: hundreds of cycle-consistent matches even with random weights
-    assert 0.0 <= em["PCK@5"] <= em["PCK@10"] <= em["PCK@20"] <= 100.0
-    assert rows["SIFT+FLANN"]["PCK@5"] is None and rows["LoFTR (random)"]["PCK@10"] is None
-    assert "n/a" in lines[3]  # sparse methods: PCK is not defined
+    assert rep["details"]["SIFT+FLANN"]["pck_at"] == "own matches"
+    assert rep["details"]["EndoMatcher (random-tiny)"]["pck_at"] == "labelled points"
+    assert rows["identity"]["KR"] == pytest.approx(100.0)  # x_t = x_s is perfectly "consistent"
     for name, row in rows.items():  # MDPA = share of labelled pairs whose predicted direction is right
         items = rep["details"][name]["motion"]
         assert len(items) == 3
@@ -274,4 +283,4 @@ def test_build_methods_names_rows(tmp_path):
     a = save_random_checkpoint(tmp_path / "a" / "best.pt", img_size=64)
     b = save_random_checkpoint(tmp_path / "b" / "best.pt", img_size=64)
     ms = build_methods(EvalConfig(input_size=64, device="cpu"), [a, b], sift=True)
-    assert [m.name for m in ms] == ["EndoMatcher (best)", "EndoMatcher (b/best)", "SIFT+FLANN"]
+    assert [m.name for m in ms] == ["EndoMatcher (best)", "EndoMatcher (b/best)", "SIFT+FLANN", "identity"]

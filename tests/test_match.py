@@ -17,9 +17,8 @@ from typer.testing import CliRunner
 
 from endomix.cli import app
 from endomix.geometry import scale_points
+from matcher.draw import GREEN, RED, YELLOW
 from matcher.inference import (
-    INLIER_RGB,
-    OUTLIER_RGB,
     EndoMatcherSeedMatcher,
     MatchConfig,
     MatchResult,
@@ -148,11 +147,23 @@ def test_ransac_outputs_files_and_png(tiny, pair, tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
     fake = MatchResult(np.array([[10, 10], [50, 60]], np.float32), np.array([[20, 20], [70, 80]], np.float32),
                        np.ones(2, np.float32), np.array([True, False]))
-    canvas = draw_matches(a, b, fake)
-    assert canvas.shape == (350, 700, 3)
-    flat = canvas.reshape(-1, 3)
-    assert np.any(np.all(flat == INLIER_RGB, axis=1)) and np.any(np.all(flat == OUTLIER_RGB, axis=1))
-    assert np.any(np.all(canvas[5:30, 5:60] == 255, axis=-1))  # the white "1/2" top-left
+    canvas = draw_matches(a, b, fake, title="EndoMatcher: a.png -> b.png")
+    bar = canvas.shape[0] - 350
+    assert canvas.shape[1:] == (700, 3) and 40 <= bar <= 120  # the pair under a title bar with the legend
+    assert np.any(np.all(canvas[:bar] == 255, axis=-1))  # white title and legend text
+    assert np.array_equal(canvas[bar:, :350][200:, 200:], a[200:, 200:])  # image 0 untouched away from lines
+    img = canvas[bar:].reshape(-1, 3)
+    assert np.any(np.all(img == GREEN, axis=1)) and np.any(np.all(img == RED, axis=1))
+    # Without RANSAC and without ground truth nothing is green: the lines say "not verified".
+    unchecked = draw_matches(a, b, dataclasses.replace(fake, inliers=None))[bar:].reshape(-1, 3)
+    assert not np.any(np.all(unchecked == GREEN, axis=1)) and np.any(np.all(unchecked == YELLOW, axis=1))
+    # Ground-truth errors decide over RANSAC: the "inlier" with a 9 px error is drawn red.
+    judged = draw_matches(a, b, fake, errors=np.array([9.0, 1.0]))[bar:]
+    assert np.all(judged[8:14, 20:60] == RED, axis=-1).any() and not np.all(judged == GREEN, axis=-1)[:14].any()
+    assert np.all(judged[58:66, 60:100] == GREEN, axis=-1).any()
+    # Many matches: at most max_lines are drawn, and the legend says so (tested through the counts).
+    many = MatchResult(np.tile(fake.xy0, (500, 1)), np.tile(fake.xy1, (500, 1)), np.ones(1000, np.float32))
+    assert draw_matches(a, b, many, max_lines=50).shape == canvas.shape
 
 
 def test_sequence_pairs_by_position():
@@ -170,7 +181,8 @@ def test_cli_match_pair_and_sequence(bladder_frames, tmp_path):
     rows = json.loads(r.stdout)["pairs"]
     assert rows[0]["N_pt"] > 0 and 0 <= rows[0]["N_inlier"] <= rows[0]["N_pt"]
     assert load_matches(tmp_path / "m.npz").inliers is not None
-    assert cv2.imread(str(tmp_path / "m.png")).shape == (350, 700, 3)
+    png = cv2.imread(str(tmp_path / "m.png"))
+    assert png.shape[1:] == (700, 3) and 350 < png.shape[0] < 350 + 120  # the pair under a title bar
     seq = tmp_path / "seq"
     seq.mkdir()
     for p in bladder_frames[:3]:

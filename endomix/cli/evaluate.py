@@ -37,6 +37,15 @@ def register(app: typer.Typer) -> None:
             "--data", help="EndoMix dataset: PCK (labels), HEA (homographies) (repeatable).")] = None,
         motion: Annotated[list[Path] | None, typer.Option(
             "--motion", help="Motion-direction label file (.json/.csv): MDPA (repeatable).")] = None,
+        depth: Annotated[list[Path] | None, typer.Option(
+            "--depth", help="Sequence with depth and poses (e.g. `endomix simulate` output): exact ground "
+            "truth (repeatable).")] = None,
+        depth_format: Annotated[str | None, typer.Option(
+            "--depth-format", help="Layout of --depth folders: generic (default), simcol3d, c3vd, endoslam.")] = None,
+        png: Annotated[Path | None, typer.Option(
+            "--png", help="Folder for match pictures of the first ground-truth pairs (correct/wrong).")] = None,
+        identity: Annotated[bool | None, typer.Option(
+            "--identity/--no-identity", help="The identity row x_t = x_s (default on).")] = None,
         config: Annotated[Path | None, typer.Option("--config", help="TOML with an [eval] table.")] = None,
         max_gap: Annotated[int | None, typer.Option("--max-gap", help="Sequence pairs up to this gap "
                                                     "(default 20).")] = None,
@@ -54,11 +63,13 @@ def register(app: typer.Typer) -> None:
         verbose: Verbose = False,
         quiet: Quiet = False,
     ) -> None:
-        """Evaluate matchers: N_pt / N_inlier / KR, PCK, HEA, MDPA and FPS, one row per method.
+        """Evaluate matchers against ground truth (precision, coverage, pose AUC, PCK, HEA) and the paper's metrics.
 
         Example: endomix eval --checkpoint runs/demo/best.pt --sift --loftr --sequence frames/ --max-gap 20
 
         Example: endomix eval --checkpoint best.pt --data data/synthetic --motion labels.json --markdown
+
+        Example: endomix eval --checkpoint best.pt --sift --depth sim/bronchus9 --png pngs/
         """
 
         def body() -> None:
@@ -70,14 +81,16 @@ def register(app: typer.Typer) -> None:
             from matcher.evaluate import EvalConfig, build_methods, evaluate
 
             overrides = {"max_gap": max_gap, "input_size": size, "max_pairs": max_pairs, "device": device,
-                         "match.mode": mode, "match.keypoints": keypoints, "match.chunk": chunk}
+                         "match.mode": mode, "match.keypoints": keypoints, "match.chunk": chunk,
+                         "depth_format": depth_format, "identity": identity}
             cfg = load_config(EvalConfig, config, overrides, section="eval" if config else None)
             if loftr_random and not loftr:
                 raise InputError("--loftr-random needs --loftr")
             methods = build_methods(cfg, checkpoint or [], random_preset or [], sift, loftr, loftr_weights,
                                     loftr_random)
-            rep = evaluate(methods, cfg, sequence or [], data or [], motion or [])
-            full = {"rows": rep.rows, "columns": rep.columns, "details": rep.details, "data": rep.data,
+            rep = evaluate(methods, cfg, sequence or [], data or [], motion or [], depth or [], png)
+            full = {"rows": rep.rows, "columns": rep.columns, "buckets": rep.buckets,
+                    "bucket_columns": rep.bucket_columns, "details": rep.details, "data": rep.data,
                     "config": rep.config}
             if out is not None:
                 out.parent.mkdir(parents=True, exist_ok=True)
@@ -86,9 +99,14 @@ def register(app: typer.Typer) -> None:
                 tmp.replace(out)
             if json_out:
                 emit_json(full)
-            elif markdown:
-                typer.echo(markdown_table(_fmt_rows(rep.rows, rep.columns), rep.columns))
             else:
-                typer.echo(table(_fmt_rows(rep.rows, rep.columns), rep.columns))
+                fmt = markdown_table if markdown else table
+                typer.echo(fmt(_fmt_rows(rep.rows, rep.columns), rep.columns))
+                if rep.buckets:
+                    typer.echo("\nby frame gap:")
+                    typer.echo(fmt(_fmt_rows(rep.buckets, rep.bucket_columns), rep.bucket_columns))
+                typer.echo(f"\nwithout ground truth (RANSAC self-consistency, speed): "
+                           f"{', '.join(rep.data['no_ground_truth'])}; the rest is against ground truth "
+                           "(docs/evaluation.md)")
 
         run(body, verbose, quiet)

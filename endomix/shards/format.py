@@ -88,3 +88,4 @@ class PairSample:
     pose_s: np.ndarray | None = None
     pose_t: np.ndarray | None = None
     homography: np.ndarray | None = None
+    frame_ids: tuple[int, int] | None = None  # source frame indices of (s, t), where stored

@@ -78,6 +78,7 @@ class _OpenClip:
         self.K = g["K"][()] if "K" in g else None
         self.T = g["cam_from_world"][()] if "cam_from_world" in g else None
         self.H = g["homographies"][()] if "homographies" in g else None
+        self.frame_ids = g["frame_ids"][()] if "frame_ids" in g else None
 
     def mask(self, i: int) -> np.ndarray:
         return self.masks[i].astype(bool)
@@ -190,6 +191,7 @@ class ShardDataset:
             pose_s=None if oc.T is None else oc.T[s],
             pose_t=None if oc.T is None else oc.T[t],
             homography=None if oc.H is None else oc.H[p],
+            frame_ids=None if oc.frame_ids is None else (int(oc.frame_ids[s]), int(oc.frame_ids[t])),
         )
 
     def __getitem__(self, index: int) -> PairSample:
