@@ -284,3 +284,83 @@ def test_build_methods_names_rows(tmp_path):
     b = save_random_checkpoint(tmp_path / "b" / "best.pt", img_size=64)
     ms = build_methods(EvalConfig(input_size=64, device="cpu"), [a, b], sift=True)
     assert [m.name for m in ms] == ["EndoMatcher (best)", "EndoMatcher (b/best)", "SIFT+FLANN", "identity"]
+
+
+# ---------------------------------------------------------------- ground truth tells good from bad
+
+GT_SIZE = 192  # bladder SfM labels and evaluation; the simulator clip is 128 px
+
+
+@pytest.fixture(scope="session")
+def bladder_sfm(tmp_path_factory, bladder_frames) -> Path:
+    """SfM labels (poses, intrinsics, correspondences) of the 11 real bladder frames at 192 px."""
+    from test_build_sfm import SIFT, _bladder, make_clip  # the clip layout written by hand, as there
+
+    from endomix.executors import ExecutorConfig
+    from endomix.labels.sfm.build import build_sfm
+
+    root = tmp_path_factory.mktemp("bladder_sfm")
+    frames, mask = _bladder(bladder_frames, GT_SIZE)
+    clip = make_clip(root / "clips" / "bladder_c0000", frames, mask, "bladder_c0000")
+    build_sfm([clip], root / "sfm", SIFT, ExecutorConfig())
+    return root / "sfm"
+
+
+@pytest.fixture(scope="session")
+def sim_clip(tmp_path_factory) -> Path:
+    """A simulated colon clip with exact depth and poses: 40 frames at 128 px (seed 1)."""
+    from endomix.simulate.api import simulate
+    from endomix.simulate.config import SimulateConfig
+
+    out = tmp_path_factory.mktemp("sim") / "colon1"
+    simulate(out, SimulateConfig(frames=40, size=128, seed=1, video=False), threads=1)
+    return out
+
+
+def _gt_methods(cfg: EvalConfig, trained_ckpt: Path) -> list:
+    from matcher.baselines import IdentityMatcher, SiftFlannMatcher
+
+    mcfg = dataclasses.replace(cfg.match_config(), max_keypoints=500)
+    trained, _ = load_model(trained_ckpt, device="cpu")
+    rand, _ = load_model(preset="tiny", random_weights=True, device="cpu")
+    # SIFT with a lower contrast threshold than the paper's 0.04, which finds ~6 matches a pair on
+    # these 192 px bladder frames (too few for any pose): the reference must be a working matcher.
+    sift = SiftFlannMatcher(cfg.input_size, contrast=0.01)
+    return [EndoMatcherMethod(rand, mcfg, "random"), EndoMatcherMethod(trained, mcfg, "barely trained"), sift,
+            IdentityMatcher(cfg.input_size)]
+
+
+@pytest.mark.slow
+def test_ground_truth_ranks_random_and_barely_trained_models_far_below_sift(bladder_sfm, sim_clip, trained_ckpt):
+    """The paper's metrics rank a random EndoMatcher above SIFT (more RANSAC inliers); the ground truth
+    does not. Real bladder pairs (SfM labels at 192 px, 20 of the 55 pairs, gaps 1-2 and 3-10 frames)
+    and simulator pairs (exact depth, 128 px, gaps 1-4 and 12-24), 500 EndoMatcher keypoints.
+    Measured (seed 0, 1 thread; random / barely trained / SIFT contrast 0.01 / identity):
+    bladder P@3 29.0 / 38.7 / 88.7 / 6.6, correct@3 17.1 / 29.7 / 48.4 / 12.8, AUC@20 4.7 / 0.0 / 8.0 / 0.0,
+    N_inlier 140 / 155 / 70 / 460; simulator: see the printed line (docs/evaluation.md)."""
+    results = {}
+    for name, kw, buckets in (("bladder", {"datasets": [bladder_sfm]}, ((1, 2), (3, 10))),
+                              ("sim", {"depth": [sim_clip]}, ((1, 4), (12, 24)))):
+        cfg = EvalConfig(input_size=GT_SIZE if name == "bladder" else 128, device="cpu", warmup=False,
+                         max_pairs=20, depth_pairs_per_bucket=4, gap_buckets=buckets, pck_max_points=100)
+        rep = evaluate(_gt_methods(cfg, trained_ckpt), cfg, **kw)
+        rows = {r["method"]: r for r in rep.rows}
+        results[name] = rows
+        print(name, {m: {k: round(r[k], 1) for k in ("N_inlier", "KR", "P@3", "correct@3", "AUC@20", "PCK@5")}
+                     for m, r in rows.items()})
+        sift = rows["SIFT+FLANN"]
+        assert sift["P@3"] >= 60.0 and sift["AUC@20"] >= 3.0, sift
+        for m in ("random", "barely trained"):
+            assert rows[m]["P@3"] <= 0.6 * sift["P@3"], (name, m, rows[m])
+            assert rows[m]["correct@3"] <= 0.7 * sift["correct@3"], (name, m, rows[m])
+            # Bladder poses are SfM poses of a near-planar wall at small baselines: every method's pose
+            # is poor there (SIFT's median error is ~60 deg), so only "not above SIFT" is asked; the
+            # simulator's exact poses separate them clearly.
+            factor = 1.0 if name == "bladder" else 0.5
+            assert rows[m]["AUC@20"] <= factor * sift["AUC@20"], (name, m, rows[m])
+        assert rows["random"]["N_inlier"] > sift["N_inlier"]  # what the paper's metrics would have rewarded
+        assert rows["identity"]["KR"] == pytest.approx(100.0)
+        large = next(b for b in rep.buckets if b["method"] == "identity" and b["gap"] == f"{buckets[1][0]}-"
+                     f"{buckets[1][1]}")
+        assert large["AUC@20"] <= 1.0 and large["P@3"] <= 10.0, large  # nothing moved: wrong at large gaps
+    assert results["bladder"]["SIFT+FLANN"]["unscored"] < 60.0  # the label field scores most SIFT matches
