@@ -1,14 +1,20 @@
-"""The GPU variant of bench_match.py: the same configurations on CUDA, with peak GPU memory.
+"""The GPU variant of bench_match.py: matches per second of EndoMatcher (base, dense and coarse-to-fine)
+against LoFTR and DISK + LightGlue at 384x384 on CUDA, with peak GPU memory.
 
-Exits with a one-line message (status 1) where no CUDA GPU is visible.
+Exits with a one-line message (status 2) where no CUDA GPU is visible, or where kornia or the DISK +
+LightGlue weights are missing (`benchmarks/gpu_prepare.sh` gathers them to carry to a GPU machine).
 
-    .venv/bin/python benchmarks/gpu_match.py --pairs 20
+    python benchmarks/gpu_match.py                      # the default configs, 20 timed pairs
+    python benchmarks/gpu_match.py --configs base-dense,loftr --pairs 5
 """
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from pathlib import Path
+
+DEFAULT_CONFIGS = "base-dense,base-coarse-to-fine,loftr,disk-lightglue"
 
 
 def main() -> None:
@@ -17,11 +23,23 @@ def main() -> None:
     if not torch.cuda.is_available():
         print("gpu_match.py: no CUDA GPU visible to torch; run benchmarks/bench_match.py for CPU figures",
               file=sys.stderr)
-        sys.exit(1)
+        sys.exit(2)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from endomix import weights
+
+    if importlib.util.find_spec("kornia") is None or weights.find("disk-lightglue") is None:
+        print("gpu_match.py: kornia or the DISK + LightGlue weights are missing (LoFTR and DISK need them): "
+              "run benchmarks/gpu_prepare.sh here and carry .gpu to the GPU machine", file=sys.stderr)
+        sys.exit(2)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_match import main as bench_main
 
-    bench_main(sys.argv[1:], device="cuda")
+    argv = sys.argv[1:]
+    if not any(a.startswith("--configs") for a in argv):
+        argv = ["--configs", DEFAULT_CONFIGS, *argv]
+    if not any(a.startswith("--pairs") for a in argv):
+        argv = ["--pairs", "20", *argv]
+    bench_main(argv, device="cuda")
 
 
 if __name__ == "__main__":

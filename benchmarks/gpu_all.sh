@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The one short GPU run (about 3-5 minutes on an H100): the base preset's train step (batch 16, bf16,
+# plain and MGDA) and matches per second of EndoMatcher against LoFTR and DISK + LightGlue at 384 px.
+# Prepare .gpu/ here first (benchmarks/gpu_prepare.sh), carry it, and run from the repo root:
+#     bash benchmarks/gpu_all.sh            # results in $OUT (or ./gpu_results) as JSON and logs
+# Without CUDA each script prints one line and exits with status 2; this script then exits 2 too.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+RES=${OUT:-gpu_results}
+mkdir -p "$RES"
+export PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+if ls .gpu/whl/*.whl >/dev/null 2>&1; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site \
+        .gpu/whl/*.whl && export PYTHONPATH="$PYTHONPATH:/tmp/site"
+fi
+[ -d .gpu/weights ] && export ENDOMIX_WEIGHTS_DIR="$PWD/.gpu/weights"
+python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(),
+      torch.cuda.get_device_name(0) if torch.cuda.is_available() else '')" | tee "$RES/env.txt"
+rc=0
+timeout 240 python3 benchmarks/gpu_train.py --steps 10 > "$RES/gpu_train.log" 2>&1 || rc=$?
+tail -n 3 "$RES/gpu_train.log"
+timeout 300 python3 benchmarks/gpu_match.py --pairs 20 --json > "$RES/gpu_match.json" 2> "$RES/gpu_match.log" || rc=$?
+tail -n 3 "$RES/gpu_match.log"
+exit $rc
