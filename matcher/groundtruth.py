@@ -130,10 +130,10 @@ class PairTruth:
         return out, ok
 
     def label_points(self, max_points: int, grid_step: float) -> np.ndarray:
-        """Labelled correspondences (M, 4) for PCK: the shard's labels, or (homography, depth) the true
+        """Labelled correspondences (M, 4) for PCK: the shard's labels where there are any, else the true
         transfer of an even grid of source FOV points (``grid_step`` original px), at most
         ``max_points`` (an even subset; 0 = all)."""
-        if self.kind == "labels":
+        if self.corr is not None:  # a shard's own labels, as training validation uses them
             c = np.asarray(self.corr, np.float32)
         else:
             xy = shared_grid(self.mask_s, grid_step)

@@ -207,8 +207,11 @@ def test_eval_cli_three_methods_on_bladder(tmp_path, shared_data, hom_sets, moti
         "eval", "--checkpoint", str(ck), "--sift", "--loftr", "--loftr-random",
         "--sequence", str(shared_data / "bladder-cystoscopy"), "--max-gap", "2", "--max-pairs", "3",
         "--data", str(hom_sets["held128"]), "--motion", str(motion_labels), "--size", "128",
-        "--config", str(cfg), "--device", "cpu", "--out", str(out), "-q"])
+        "--config", str(cfg), "--device", "cpu", "--out", str(out), "--png", str(tmp_path / "png"), "-q"])
     assert r.exit_code == 0, r.output
+    pngs = sorted((tmp_path / "png").glob("*.png"))  # the first ground-truth pairs, one per method
+    assert len(pngs) == 4 * 2 and any(p.name.startswith("identity__") for p in pngs)
+    assert cv2.imread(str(pngs[0])).shape[0] > 128  # the pair under its title and legend
     lines = r.stdout.strip().splitlines()
     assert lines[0].split()[:5] == ["method", "pairs", "N_pt", "N_inlier", "KR"]
     assert len(lines[:lines.index("")]) == 2 + 4  # header, rule, 3 methods and the identity row
