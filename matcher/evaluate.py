@@ -115,6 +115,7 @@ class EvalConfig:
     gap_buckets: tuple[tuple[int, int], ...] = ((1, 5), (6, 10), (11, 20), (21, 40))
     depth_format: str = "generic"  # reader of --depth folders (simulate writes generic)
     depth_pairs_per_bucket: int = 8  # --depth: evenly spaced pairs per gap bucket per sequence; 0 = all
+    depth_rel_threshold: float = 0.02  # --depth: occlusion check (relative depth disagreement), as build-depth
     label_max_edge: float = 32.0  # model-input px: longest Delaunay edge the label field is trusted over
     identity: bool = True  # the identity row (x_t = x_s) in every table
     identity_stride: int = 8
@@ -630,7 +631,7 @@ def _eval_depth(folder: Path, methods: list[Any], timers: list[_Timer], accs: li
         (im_s, d_s), (im_t, d_t) = get(s), get(t)
         truth = PairTruth("depth", mask_s=seq.fov_mask, mask_t=seq.fov_mask, depth_s=d_s, depth_t=d_t,
                           K_s=seq.K, K_t=seq.K, T_ts=relative_pose(seq.cam_from_world[s], seq.cam_from_world[t]),
-                          frame_gap=t - s)
+                          frame_gap=t - s, rel_threshold=cfg.depth_rel_threshold)
         bucket = gap_bucket(t - s, cfg.gap_buckets)
         shown[bucket] = shown.get(bucket, 0) + 1
         meta = {"source": str(folder), "pair": f"{seq.name}:{s}-{t}", "gap": t - s, "kind": "depth",

@@ -738,8 +738,12 @@ def match_files(model: Any, cfg: MatchConfig, images: list[Path] | None = None,
             save_matches(out / f"{stem}.{out_format}" if sequence is not None else out, r, extra)
         if png is not None:
             w = weights or {}
-            src = Path(w["path"]).name if "path" in w else f"{w.get('preset', '?')}, random"
-            title = f"EndoMatcher ({src}): {paths[a].name} -> {paths[b].name}"
+            if isinstance(model, torch.nn.Module):
+                src = Path(w["path"]).name if "path" in w else f"{w.get('preset', '?')}, random"
+                name = f"EndoMatcher ({src})"
+            else:
+                name = getattr(model, "name", r.method)
+            title = f"{name}: {paths[a].name} -> {paths[b].name}"
             save_png(png / f"{stem}.png" if sequence is not None else png,
                      draw_matches(imgs[a], imgs[b], r, title=title))
         rows.append({"source": paths[a].name, "target": paths[b].name,
