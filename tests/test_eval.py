@@ -340,7 +340,8 @@ def test_ground_truth_ranks_random_and_barely_trained_models_far_below_sift(blad
     and simulator pairs (exact depth, 128 px, gaps 1-4 and 12-24), 500 EndoMatcher keypoints.
     Measured (seed 0, 1 thread; random / barely trained / SIFT contrast 0.01 / identity):
     bladder P@3 29.0 / 38.7 / 88.7 / 6.6, correct@3 17.1 / 29.7 / 48.4 / 12.8, AUC@20 4.7 / 0.0 / 8.0 / 0.0,
-    N_inlier 140 / 155 / 70 / 460; simulator: see the printed line (docs/evaluation.md)."""
+    N_inlier 140 / 155 / 70 / 460; simulator P@3 18.2 / 21.6 / 72.8 / 30.9, AUC@20 0.0 / 0.0 / 20.8 / 0.0,
+    N_inlier 57 / 69 / 53 / 176 (docs/evaluation.md)."""
     results = {}
     for name, kw, buckets in (("bladder", {"datasets": [bladder_sfm]}, ((1, 2), (3, 10))),
                               ("sim", {"depth": [sim_clip]}, ((1, 4), (12, 24)))):
