@@ -298,7 +298,7 @@ def test_eval_rows_and_match_png_without_checkpoint(tmp_path, shared_data, bladd
         "--config", str(cfg), "--device", "cpu", "--out", str(out), "-q"])
     assert r.exit_code == 0, r.output
     rows = {row["method"]: row for row in json.loads(out.read_text())["rows"]}
-    assert set(rows) == {"SIFT+FLANN", "DISK+LightGlue", "ALIKED+LightGlue"}
+    assert set(rows) == {"SIFT+FLANN", "DISK+LightGlue", "ALIKED+LightGlue", "identity"}  # identity: always
     for name in ("DISK+LightGlue", "ALIKED+LightGlue"):
         assert rows[name]["pairs"] == 1 and rows[name]["N_inlier"] > 100, rows[name]
         assert rows[name]["N_pt"] > rows["SIFT+FLANN"]["N_pt"]
