@@ -183,10 +183,14 @@ def test_exact_predictions_score_100(hom_sets):
     rep = evaluate([Oracle(hom_sets["held"])], EvalConfig(input_size=SIZE, warmup=False),
                    datasets=[hom_sets["held"]])
     row = rep.rows[0]
-    assert rep.columns == ["method", "PCK@5", "PCK@10", "PCK@20", "HEA@3", "HEA@5", "FPS", "FPS/1K"]
+    assert rep.columns == ["method", "pairs", "N_pt", "N_inlier", "KR", "P@1", "P@3", "P@5", "correct@3",
+                           "coverage", "unscored", "PCK@5", "PCK@10", "PCK@20", "HEA@3", "HEA@5", "FPS", "FPS/1K"]
     assert row["PCK@5"] == pytest.approx(100.0)
     assert row["HEA@3"] == pytest.approx(100.0, abs=0.5)
-    assert rep.data["datasets"][str(hom_sets["held"])] == {"pairs": 4, "labelled": 4, "homography": 4}
+    assert row["P@1"] == pytest.approx(100.0) and 0.0 < row["unscored"] < 60.0  # some warp out of view
+    assert row["correct@3"] > 50 and row["coverage"] > 90.0
+    assert rep.data["datasets"][str(hom_sets["held"])] == {"pairs": 4, "labelled": 4, "homography": 4, "pose": 0}
+    assert [b["gap"] for b in rep.buckets] == ["synthetic"] and rep.buckets[0]["gt_pairs"] == 4
 
 
 # ---------------------------------------------------------------- the three methods on real data
@@ -203,28 +207,36 @@ def test_eval_cli_three_methods_on_bladder(tmp_path, shared_data, hom_sets, moti
         "eval", "--checkpoint", str(ck), "--sift", "--loftr", "--loftr-random",
         "--sequence", str(shared_data / "bladder-cystoscopy"), "--max-gap", "2", "--max-pairs", "3",
         "--data", str(hom_sets["held128"]), "--motion", str(motion_labels), "--size", "128",
-        "--config", str(cfg), "--device", "cpu", "--out", str(out), "-q"])
+        "--config", str(cfg), "--device", "cpu", "--out", str(out), "--png", str(tmp_path / "png"), "-q"])
     assert r.exit_code == 0, r.output
+    pngs = sorted((tmp_path / "png").glob("*.png"))  # the first ground-truth pairs, one per method
+    assert len(pngs) == 4 * 2 and any(p.name.startswith("identity__") for p in pngs)
+    assert cv2.imread(str(pngs[0])).shape[0] > 128  # the pair under its title and legend
     lines = r.stdout.strip().splitlines()
     assert lines[0].split()[:5] == ["method", "pairs", "N_pt", "N_inlier", "KR"]
-    assert len(lines) == 2 + 3
+    assert len(lines[:lines.index("")]) == 2 + 4  # header, rule, 3 methods and the identity row
+    assert "without ground truth" in lines[-1] and "N_inlier" in lines[-1]
     rep = json.loads(out.read_text())
     rows = {row["method"]: row for row in rep["rows"]}
-    assert set(rows) == {"EndoMatcher (random-tiny)", "SIFT+FLANN", "LoFTR (random)"}
+    assert set(rows) == {"EndoMatcher (random-tiny)", "SIFT+FLANN", "LoFTR (random)", "identity"}
+    n_hom = rep["data"]["datasets"][str(hom_sets["held128"])]["homography"]
     for name, row in rows.items():
-        assert row["pairs"] == 3
+        assert row["pairs"] == 3 + n_hom  # the sequence pairs and the homography pairs
         assert 0 <= row["N_inlier"] <= row["N_pt"]
         assert 0.0 <= row["KR"] <= 100.0
         assert 0.0 <= row["HEA@3"] <= row["HEA@5"] <= 100.0
         assert 0.0 <= row["MDPA"] <= 100.0
+        assert 0.0 <= row["P@1"] <= row["P@3"] <= row["P@5"] <= 100.0
         assert row["FPS"] > 0 and row["FPS/1K"] >= 0
         seq = rep["details"][name]["sequences"][str(shared_data / "bladder-cystoscopy")]
-        assert seq["KR"] == pytest.approx(row["KR"])
+        assert seq["pairs"] == 3 and 0.0 <= seq["KR"] <= 100.0
+        if name != "LoFTR (random)":  # random LoFTR may have no scorable match: n/a
+            assert 0.0 <= row["PCK@5"] <= row["PCK@10"] <= row["PCK@20"] <= 100.0  # every method has PCK
     em = rows["EndoMatcher (random-tiny)"]
     assert em["N_pt"] > 100  # dense: hundreds of cycle-consistent matches even with random weights
-    assert 0.0 <= em["PCK@5"] <= em["PCK@10"] <= em["PCK@20"] <= 100.0
-    assert rows["SIFT+FLANN"]["PCK@5"] is None and rows["LoFTR (random)"]["PCK@10"] is None
-    assert "n/a" in lines[3]  # sparse methods: PCK is not defined
+    assert rep["details"]["SIFT+FLANN"]["pck_at"] == "own matches"
+    assert rep["details"]["EndoMatcher (random-tiny)"]["pck_at"] == "labelled points"
+    assert rows["identity"]["KR"] == pytest.approx(100.0)  # x_t = x_s is perfectly "consistent"
     for name, row in rows.items():  # MDPA = share of labelled pairs whose predicted direction is right
         items = rep["details"][name]["motion"]
         assert len(items) == 3
@@ -274,4 +286,85 @@ def test_build_methods_names_rows(tmp_path):
     a = save_random_checkpoint(tmp_path / "a" / "best.pt", img_size=64)
     b = save_random_checkpoint(tmp_path / "b" / "best.pt", img_size=64)
     ms = build_methods(EvalConfig(input_size=64, device="cpu"), [a, b], sift=True)
-    assert [m.name for m in ms] == ["EndoMatcher (best)", "EndoMatcher (b/best)", "SIFT+FLANN"]
+    assert [m.name for m in ms] == ["EndoMatcher (best)", "EndoMatcher (b/best)", "SIFT+FLANN", "identity"]
+
+
+# ---------------------------------------------------------------- ground truth tells good from bad
+
+GT_SIZE = 192  # bladder SfM labels and evaluation; the simulator clip is 128 px
+
+
+@pytest.fixture(scope="session")
+def bladder_sfm(tmp_path_factory, bladder_frames) -> Path:
+    """SfM labels (poses, intrinsics, correspondences) of the 11 real bladder frames at 192 px."""
+    from test_build_sfm import SIFT, _bladder, make_clip  # the clip layout written by hand, as there
+
+    from endomix.executors import ExecutorConfig
+    from endomix.labels.sfm.build import build_sfm
+
+    root = tmp_path_factory.mktemp("bladder_sfm")
+    frames, mask = _bladder(bladder_frames, GT_SIZE)
+    clip = make_clip(root / "clips" / "bladder_c0000", frames, mask, "bladder_c0000")
+    build_sfm([clip], root / "sfm", SIFT, ExecutorConfig())
+    return root / "sfm"
+
+
+@pytest.fixture(scope="session")
+def sim_clip(tmp_path_factory) -> Path:
+    """A simulated colon clip with exact depth and poses: 40 frames at 128 px (seed 1)."""
+    from endomix.simulate.api import simulate
+    from endomix.simulate.config import SimulateConfig
+
+    out = tmp_path_factory.mktemp("sim") / "colon1"
+    simulate(out, SimulateConfig(frames=40, size=128, seed=1, video=False), threads=1)
+    return out
+
+
+def _gt_methods(cfg: EvalConfig, trained_ckpt: Path) -> list:
+    from matcher.baselines import IdentityMatcher, SiftFlannMatcher
+
+    mcfg = dataclasses.replace(cfg.match_config(), max_keypoints=500)
+    trained, _ = load_model(trained_ckpt, device="cpu")
+    rand, _ = load_model(preset="tiny", random_weights=True, device="cpu")
+    # SIFT with a lower contrast threshold than the paper's 0.04, which finds ~6 matches a pair on
+    # these 192 px bladder frames (too few for any pose): the reference must be a working matcher.
+    sift = SiftFlannMatcher(cfg.input_size, contrast=0.01)
+    return [EndoMatcherMethod(rand, mcfg, "random"), EndoMatcherMethod(trained, mcfg, "barely trained"), sift,
+            IdentityMatcher(cfg.input_size)]
+
+
+@pytest.mark.slow
+def test_ground_truth_ranks_random_and_barely_trained_models_far_below_sift(bladder_sfm, sim_clip, trained_ckpt):
+    """The paper's metrics rank a random EndoMatcher above SIFT (more RANSAC inliers); the ground truth
+    does not. Real bladder pairs (SfM labels at 192 px, 20 of the 55 pairs, gaps 1-2 and 3-10 frames)
+    and simulator pairs (exact depth, 128 px, gaps 1-4 and 12-24), 500 EndoMatcher keypoints.
+    Measured (seed 0, 1 thread; random / barely trained / SIFT contrast 0.01 / identity):
+    bladder P@3 29.0 / 38.7 / 88.7 / 6.6, correct@3 17.1 / 29.7 / 48.4 / 12.8, AUC@20 4.7 / 0.0 / 8.0 / 0.0,
+    N_inlier 140 / 155 / 70 / 460; simulator P@3 18.2 / 21.6 / 72.8 / 30.9, AUC@20 0.0 / 0.0 / 20.8 / 0.0,
+    N_inlier 57 / 69 / 53 / 176 (docs/evaluation.md)."""
+    results = {}
+    for name, kw, buckets in (("bladder", {"datasets": [bladder_sfm]}, ((1, 2), (3, 10))),
+                              ("sim", {"depth": [sim_clip]}, ((1, 4), (12, 24)))):
+        cfg = EvalConfig(input_size=GT_SIZE if name == "bladder" else 128, device="cpu", warmup=False,
+                         max_pairs=20, depth_pairs_per_bucket=4, gap_buckets=buckets, pck_max_points=100)
+        rep = evaluate(_gt_methods(cfg, trained_ckpt), cfg, **kw)
+        rows = {r["method"]: r for r in rep.rows}
+        results[name] = rows
+        print(name, {m: {k: round(r[k], 1) for k in ("N_inlier", "KR", "P@3", "correct@3", "AUC@20", "PCK@5")}
+                     for m, r in rows.items()})
+        sift = rows["SIFT+FLANN"]
+        assert sift["P@3"] >= 60.0 and sift["AUC@20"] >= 3.0, sift
+        for m in ("random", "barely trained"):
+            assert rows[m]["P@3"] <= 0.6 * sift["P@3"], (name, m, rows[m])
+            assert rows[m]["correct@3"] <= 0.7 * sift["correct@3"], (name, m, rows[m])
+            # Bladder poses are SfM poses of a near-planar wall at small baselines: every method's pose
+            # is poor there (SIFT's median error is ~60 deg), so only "not above SIFT" is asked; the
+            # simulator's exact poses separate them clearly.
+            factor = 1.0 if name == "bladder" else 0.5
+            assert rows[m]["AUC@20"] <= factor * sift["AUC@20"], (name, m, rows[m])
+        assert rows["random"]["N_inlier"] > sift["N_inlier"]  # what the paper's metrics would have rewarded
+        assert rows["identity"]["KR"] == pytest.approx(100.0)
+        large = next(b for b in rep.buckets if b["method"] == "identity" and b["gap"] == f"{buckets[1][0]}-"
+                     f"{buckets[1][1]}")
+        assert large["AUC@20"] <= 1.0 and large["P@3"] <= 10.0, large  # nothing moved: wrong at large gaps
+    assert results["bladder"]["SIFT+FLANN"]["unscored"] < 60.0  # the label field scores most SIFT matches

@@ -121,3 +121,4 @@ class PairSample:
     dist_s: np.ndarray | None = None  # that model's distortion parameters (COLMAP order)
     dist_t: np.ndarray | None = None
     quality: dict[str, np.ndarray] | None = None  # QUALITY_FIELDS rows aligned with corr (SfM labels)
+    frame_ids: tuple[int, int] | None = None  # source frame indices of (s, t), where stored

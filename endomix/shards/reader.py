@@ -140,6 +140,7 @@ class _OpenClip:
         self.dist = g["distortion"][()] if "distortion" in g else None  # schema version >= 2
         self.camera_model = str(g.attrs.get("camera_model", ""))
         self.quality = {k: g["corr_quality"][k] for k in g["corr_quality"]} if "corr_quality" in g else None
+        self.frame_ids = g["frame_ids"][()] if "frame_ids" in g else None
 
     def mask(self, i: int) -> np.ndarray:
         return self.masks[i].astype(bool)
@@ -256,6 +257,7 @@ class ShardDataset:
             dist_s=None if oc.dist is None else oc.dist[s],
             dist_t=None if oc.dist is None else oc.dist[t],
             quality=None if oc.quality is None else {k: np.asarray(v[o0:o1]) for k, v in oc.quality.items()},
+            frame_ids=None if oc.frame_ids is None else (int(oc.frame_ids[s]), int(oc.frame_ids[t])),
         )
 
     def __getitem__(self, index: int) -> PairSample:
