@@ -15,7 +15,7 @@ Data (all built by the toolkit from the built-in simulator and ../shared/data):
 - synthetic homography pairs: ``build-synthetic`` from the real surgery video's frames and the
   simulated clips' frames.
 
-Training (pipelines/experiment_*.toml, tiny preset, 160 px, batch 4, the same steps and seed):
+Training (pipelines/experiment_*.toml, tiny preset, 128 px, batch 4, 120 steps, seed 0 for every arm):
 (a) synthetic pairs only, (b) the EndoMix mix (SfM + depth + synthetic, MGDA), (c) (b) with the
 progressive schedule (synthetic first, then real labels with the ResNet frozen).
 
@@ -53,7 +53,7 @@ class Step:
     name: str
     argv: tuple[str, ...]
     output: Path
-    phase: str  # data | train | eval
+    phase: str  # data | train | eval-baselines | eval
     resumable: bool = False  # training: re-run with --resume when unfinished
 
 
@@ -127,16 +127,22 @@ def train_steps(o: Path, steps: int | None) -> list[Step]:
 
 
 def eval_steps(o: Path, size: int, max_pairs: int, extra: tuple[str, ...]) -> list[Step]:
-    """One ``endomix eval`` table per held-out set, every method at ``size``."""
+    """Per held-out set, two ``endomix eval`` tables at ``size``: the baselines (identity, SIFT, an
+    untrained tiny model, plus ``extra`` methods) and the three trained arms. Split so that the
+    baselines can be evaluated while the arms still train; the report joins them."""
     ckpts = []
     for arm in ARMS:
         ckpts += ["--checkpoint", f"{o}/models/{ARM_NAMES[arm]}.pt"]
+    common = ("--config", str(REPO / "pipelines" / "experiment_eval.toml"), "--size", str(size), "--max-pairs",
+              str(max_pairs), "--device", "cpu")
     out = []
     for name in SETS:
-        argv = ("eval", *ckpts, "--random-preset", "tiny", "--sift", *extra, "--data", f"{o}/heldout/{name}",
-                "--size", str(size), "--max-pairs", str(max_pairs), "--device", "cpu",
-                "--out", f"{o}/eval/{name}.json")
-        out.append(Step(f"eval-{name}", argv, o / "eval" / name, "eval"))
+        data = ("--data", f"{o}/heldout/{name}")
+        out.append(Step(f"eval-baselines-{name}", ("eval", "--random-preset", "tiny", "--sift", *extra, *data,
+                                                   *common, "--out", f"{o}/eval/baselines-{name}.json"),
+                        o / "eval" / f"baselines-{name}", "eval-baselines"))
+        out.append(Step(f"eval-arms-{name}", ("eval", *ckpts, "--no-identity", *data, *common, "--out",
+                                              f"{o}/eval/arms-{name}.json"), o / "eval" / f"arms-{name}", "eval"))
     return out
 
 
@@ -206,9 +212,12 @@ def report(o: Path, plot: Path | None) -> str:
     """Markdown tables (overall and by gap bucket, per held-out set) from ``eval/*.json``; optional PNG."""
     reports = {}
     for name in SETS:
-        f = o / "eval" / f"{name}.json"
-        if f.is_file():
-            reports[name] = json.loads(f.read_text())
+        parts = [json.loads(f.read_text()) for f in (o / "eval" / f"baselines-{name}.json",
+                                                      o / "eval" / f"arms-{name}.json") if f.is_file()]
+        if parts:
+            reports[name] = {"columns": parts[0]["columns"], "bucket_columns": parts[0].get("bucket_columns", []),
+                             "rows": [r for p in parts for r in p["rows"]],
+                             "buckets": [r for p in parts for r in p.get("buckets", [])]}
     if not reports:
         raise SystemExit(f"no evaluation found under {o / 'eval'}; run the eval phase first")
     lines = []
@@ -263,12 +272,12 @@ def main(argv: list[str] | None = None) -> int:
     """Command line: build the data, train the three arms, evaluate (or one phase of it)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True, help="work folder (data, runs, eval JSON)")
-    ap.add_argument("--only", choices=("data", "train", "eval", "report"), action="append",
+    ap.add_argument("--only", choices=("data", "train", "eval-baselines", "eval", "report"), action="append",
                     help="run only this phase (repeatable); default: all four")
     ap.add_argument("--arms", default="abc", help="training arms to run (default abc)")
     ap.add_argument("--sim-size", type=int, default=256, help="simulated / labelled frame side, px (256)")
     ap.add_argument("--eval-size", type=int, default=256, help="input side of every method at eval (256)")
-    ap.add_argument("--eval-pairs", type=int, default=40, help="pairs per held-out set (40)")
+    ap.add_argument("--eval-pairs", type=int, default=20, help="pairs per held-out set, evenly spaced (20)")
     ap.add_argument("--steps", type=int, default=None, help="cap the optimiser steps of each arm (default: recipe)")
     ap.add_argument("--threads", type=int, default=2, help="torch/OpenMP threads per command (2)")
     ap.add_argument("--eval-extra", default="", help="extra flags for `endomix eval` (e.g. '--disk-lightglue')")
@@ -276,18 +285,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", type=Path, default=REPO / "docs" / "img" / "experiment_results.png",
                     help="PNG of the report phase (default docs/img/experiment_results.png)")
     a = ap.parse_args(argv)
-    phases = set(a.only or ("data", "train", "eval", "report"))
+    phases = set(a.only or ("data", "train", "eval-baselines", "eval", "report"))
     o = a.out.resolve()
     plan = []
     if "data" in phases:
         plan += data_steps(o, a.sim_size)
     if "train" in phases:
         plan += [s for s in train_steps(o, a.steps) if s.name[-1] in a.arms]
-    if "eval" in phases:
-        plan += eval_steps(o, a.eval_size, a.eval_pairs, tuple(shlex.split(a.eval_extra)))
+    plan += [s for s in eval_steps(o, a.eval_size, a.eval_pairs, tuple(shlex.split(a.eval_extra))) if s.phase in phases]
     t0 = time.time()
     for step in plan:
-        run_step(step, a.threads, force=a.force_eval and step.phase == "eval")
+        run_step(step, a.threads, force=a.force_eval and step.phase.startswith("eval"))
     print(f"\nall steps done in {(time.time() - t0) / 60:.1f} min", flush=True)
     if "report" in phases:
         print(report(o, a.plot))
