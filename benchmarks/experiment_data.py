@@ -15,7 +15,7 @@ Data (all built by the toolkit from the built-in simulator and ../shared/data):
 - synthetic homography pairs: ``build-synthetic`` from the real surgery video's frames and the
   simulated clips' frames.
 
-Training (pipelines/experiment_*.toml, tiny preset, 128 px, batch 4, 120 steps, seed 0 for every arm):
+Training (pipelines/experiment_*.toml, tiny preset, 128 px, batch 4, 60 steps, seed 0 for every arm):
 (a) synthetic pairs only, (b) the EndoMix mix (SfM + depth + synthetic, MGDA), (c) (b) with the
 progressive schedule (synthetic first, then real labels with the ResNet frozen).
 
@@ -29,6 +29,7 @@ video instead (see docs/results.md).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -126,13 +127,10 @@ def train_steps(o: Path, steps: int | None) -> list[Step]:
     return out
 
 
-def eval_steps(o: Path, size: int, max_pairs: int, extra: tuple[str, ...]) -> list[Step]:
-    """Per held-out set, two ``endomix eval`` tables at ``size``: the baselines (identity, SIFT, an
-    untrained tiny model, plus ``extra`` methods) and the three trained arms. Split so that the
-    baselines can be evaluated while the arms still train; the report joins them."""
-    ckpts = []
-    for arm in ARMS:
-        ckpts += ["--checkpoint", f"{o}/models/{ARM_NAMES[arm]}.pt"]
+def eval_steps(o: Path, size: int, max_pairs: int, extra: tuple[str, ...], arms: str = "abc") -> list[Step]:
+    """Per held-out set, ``endomix eval`` tables at ``size``: one of the baselines (identity, SIFT, an
+    untrained tiny model, plus ``extra`` methods) and one per trained arm, so that they can run in
+    parallel and the baselines while the arms still train; the report joins them (same pairs)."""
     common = ("--config", str(REPO / "pipelines" / "experiment_eval.toml"), "--size", str(size), "--max-pairs",
               str(max_pairs), "--device", "cpu")
     out = []
@@ -141,8 +139,11 @@ def eval_steps(o: Path, size: int, max_pairs: int, extra: tuple[str, ...]) -> li
         out.append(Step(f"eval-baselines-{name}", ("eval", "--random-preset", "tiny", "--sift", *extra, *data,
                                                    *common, "--out", f"{o}/eval/baselines-{name}.json"),
                         o / "eval" / f"baselines-{name}", "eval-baselines"))
-        out.append(Step(f"eval-arms-{name}", ("eval", *ckpts, "--no-identity", *data, *common, "--out",
-                                              f"{o}/eval/arms-{name}.json"), o / "eval" / f"arms-{name}", "eval"))
+        for arm in arms:
+            tag = f"{ARM_NAMES[arm]}-{name}"
+            out.append(Step(f"eval-{tag}", ("eval", "--checkpoint", f"{o}/models/{ARM_NAMES[arm]}.pt",
+                                            "--no-identity", *data, *common, "--out", f"{o}/eval/{tag}.json"),
+                            o / "eval" / tag, "eval"))
     return out
 
 
@@ -161,7 +162,8 @@ def link_models(o: Path) -> None:
     for arm, name in ARM_NAMES.items():
         link = o / "models" / f"{name}.pt"
         if not link.is_symlink():
-            link.symlink_to(o / "runs" / arm / "last.pt")
+            with contextlib.suppress(FileExistsError):  # parallel eval runs link the same files
+                link.symlink_to(o / "runs" / arm / "last.pt")
 
 
 def run_step(step: Step, threads: int, force: bool) -> float | None:
@@ -212,8 +214,8 @@ def report(o: Path, plot: Path | None) -> str:
     """Markdown tables (overall and by gap bucket, per held-out set) from ``eval/*.json``; optional PNG."""
     reports = {}
     for name in SETS:
-        parts = [json.loads(f.read_text()) for f in (o / "eval" / f"baselines-{name}.json",
-                                                      o / "eval" / f"arms-{name}.json") if f.is_file()]
+        files = [o / "eval" / f"baselines-{name}.json", *(o / "eval" / f"{ARM_NAMES[a]}-{name}.json" for a in ARMS)]
+        parts = [json.loads(f.read_text()) for f in files if f.is_file()]
         if parts:
             reports[name] = {"columns": parts[0]["columns"], "bucket_columns": parts[0].get("bucket_columns", []),
                              "rows": [r for p in parts for r in p["rows"]],
@@ -273,8 +275,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True, help="work folder (data, runs, eval JSON)")
     ap.add_argument("--only", choices=("data", "train", "eval-baselines", "eval", "report"), action="append",
-                    help="run only this phase (repeatable); default: all four")
+                    help="run only this phase (repeatable); default: all five, in order")
     ap.add_argument("--arms", default="abc", help="training arms to run (default abc)")
+    ap.add_argument("--sets", default=",".join(SETS), help=f"held-out sets to evaluate (default {','.join(SETS)})")
     ap.add_argument("--sim-size", type=int, default=256, help="simulated / labelled frame side, px (256)")
     ap.add_argument("--eval-size", type=int, default=256, help="input side of every method at eval (256)")
     ap.add_argument("--eval-pairs", type=int, default=20, help="pairs per held-out set, evenly spaced (20)")
@@ -292,7 +295,9 @@ def main(argv: list[str] | None = None) -> int:
         plan += data_steps(o, a.sim_size)
     if "train" in phases:
         plan += [s for s in train_steps(o, a.steps) if s.name[-1] in a.arms]
-    plan += [s for s in eval_steps(o, a.eval_size, a.eval_pairs, tuple(shlex.split(a.eval_extra))) if s.phase in phases]
+    sets = a.sets.split(",")
+    plan += [s for s in eval_steps(o, a.eval_size, a.eval_pairs, tuple(shlex.split(a.eval_extra)), a.arms)
+             if s.phase in phases and s.output.name.endswith(tuple(sets))]
     t0 = time.time()
     for step in plan:
         run_step(step, a.threads, force=a.force_eval and step.phase.startswith("eval"))
