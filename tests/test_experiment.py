@@ -7,7 +7,7 @@ and synthetic pairs from the 3 other bladder frames. Precision is scored here di
 exact labels: the share of labelled source points whose predicted match (heatmap argmax) lies within
 3, 5, 10 px (128 px input) of the label, for the model and for the identity matcher (x_t = x_s).
 
-Measured here (torch 2.14.1 CPU, 1 thread, seed 0; docs/results.md): on the bronchus, precision
+Measured here (torch 2.14.1 CPU, 1 thread, seed 0; 107 s at load 3-6; docs/results.md): on the bronchus, precision
 @3/5/10 identity 6.8 / 17.6 / 49.3 %, untrained 8.1 / 14.6 / 30.6 %, after 35 steps 4.3 / 13.4 /
 47.2 %; on the bladder pairs identity 2.3 / 7.1 / 25.0 %, untrained 18.3 / 33.2 / 53.3 %, trained
 6.2 / 14.7 / 43.4 %. So this short mix training does NOT beat the identity, nor the untrained model
