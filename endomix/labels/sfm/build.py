@@ -123,7 +123,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         raise InputError(f"clip {clip.clip_id}: fov_mask.png is {mask.shape[::-1]}, frames are {w}x{h}")
     camera = parse_camera(cfg.camera, w, h)
     prior = focal_prior(mask, cfg.fov_deg)
-    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap)
+    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
     matcher = make_matcher(cfg, device)
     cache = None
     if cache_dir is not None:

@@ -143,20 +143,25 @@ def _camera(spec: CameraSpec, width: int, height: int, focal_factor: float):
     return pycolmap.Camera.create_from_model_name(1, spec.model, f, width, height)
 
 
+def _seeded_pipeline(o, cfg: SfmConfig, seed: int):
+    """Settings both mappers share: single-threaded and seeded, several models, our minimum sizes."""
+    o.num_threads = 1  # determinism: the same inputs give the same model in any process
+    o.random_seed = int(seed)
+    o.multiple_models = True
+    o.min_model_size = cfg.min_registered
+    o.min_num_matches = cfg.min_num_matches
+    o.mapper.num_threads = 1
+    o.mapper.random_seed = int(seed)
+    return o
+
+
 def mapper_options(cfg: SfmConfig, seed: int, fixed_intrinsics: bool):
     """IncrementalPipelineOptions relaxed for forward-moving endoscopy, single-threaded and seeded."""
     import pycolmap
 
-    o = pycolmap.IncrementalPipelineOptions()
-    o.num_threads = 1  # determinism: the same inputs give the same model in any process
-    o.random_seed = int(seed)
+    o = _seeded_pipeline(pycolmap.IncrementalPipelineOptions(), cfg, seed)
     o.extract_colors = False
-    o.multiple_models = True
-    o.min_model_size = cfg.min_registered
-    o.min_num_matches = cfg.min_num_matches
     m = o.mapper
-    m.num_threads = 1
-    m.random_seed = int(seed)
     m.init_min_tri_angle = cfg.init_min_tri_angle
     m.init_max_forward_motion = cfg.init_max_forward_motion
     m.init_min_num_inliers = cfg.init_min_num_inliers
@@ -165,12 +170,37 @@ def mapper_options(cfg: SfmConfig, seed: int, fixed_intrinsics: bool):
     m.filter_max_reproj_error = cfg.filter_max_reproj_error
     o.triangulation.min_angle = cfg.tri_min_angle
     o.triangulation.random_seed = int(seed)
+    # Global BA runs each time the model grows by these ratios; the local BA of every new frame
+    # keeps it accurate in between (docs/sfm.md, "Speed"). COLMAP's defaults: 1.1, 1.1, 5.
+    o.ba_global_frames_ratio = cfg.ba_global_frames_ratio
+    o.ba_global_points_ratio = cfg.ba_global_points_ratio
+    o.ba_global_max_refinements = cfg.ba_global_max_refinements
     if fixed_intrinsics:
         o.ba_refine_focal_length = False
         o.ba_refine_principal_point = False
         o.ba_refine_extra_params = False
         m.abs_pose_refine_focal_length = False
         m.abs_pose_refine_extra_params = False
+    return o
+
+
+def global_mapper_options(cfg: SfmConfig, seed: int, fixed_intrinsics: bool):
+    """GlobalPipelineOptions (GLOMAP) with our triangulation angles, single-threaded and seeded."""
+    import pycolmap
+
+    o = _seeded_pipeline(pycolmap.GlobalPipelineOptions(), cfg, seed)
+    m = o.mapper
+    m.min_tri_angle_deg = cfg.tri_min_angle
+    m.retriangulation.min_angle = cfg.tri_min_angle
+    m.retriangulation.random_seed = int(seed)
+    m.rotation_averaging.random_seed = int(seed)
+    m.global_positioning.random_seed = int(seed)
+    m.global_positioning.use_gpu = False
+    m.bundle_adjustment.ceres.use_gpu = False
+    if fixed_intrinsics:
+        m.bundle_adjustment.refine_focal_length = False
+        m.bundle_adjustment.refine_principal_point = False
+        m.bundle_adjustment.refine_extra_params = False
     return o
 
 
@@ -244,27 +274,18 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
                 db.write_frame(fr)
                 db.write_keypoints(iid, np.asarray(kp, np.float32).reshape(-1, 2) + 0.5)
                 image_ids.append(iid)
-            for (a, b), m in zip(graph.pairs, graph.matches, strict=True):
-                m = np.asarray(m, np.uint32).reshape(-1, 2)
-                if len(m) == 0:
-                    continue
+            for tvg, (a, b), m in _two_view_geometries(graph, cam, tv_opts, cfg):
                 ia, ib = image_ids[int(a)], image_ids[int(b)]
                 db.write_matches(ia, ib, m)
-                if len(m) < cfg.verify_min_inliers:
-                    continue
-                p0 = graph.keypoints[int(a)].astype(np.float64) + 0.5
-                p1 = graph.keypoints[int(b)].astype(np.float64) + 0.5
-                # Without a prior focal this fits F and H only, so it does not depend on the focal
-                # guess and the retries below can reuse these geometries.
-                tvg = pycolmap.estimate_two_view_geometry(cam, p0, cam, p1, m, tv_opts)
-                if len(tvg.inlier_matches) >= cfg.verify_min_inliers:
+                if tvg is not None and len(tvg.inlier_matches) >= cfg.verify_min_inliers:
                     db.write_two_view_geometry(ia, ib, tvg)
                     n_verified += 1
         log.debug("%d of %d pairs verified", n_verified, len(graph.pairs))
         if n_verified == 0:
             raise InputError("SfM failed: no image pair passed geometric verification (too few or "
                              "inconsistent matches)")
-        opts = mapper_options(cfg, seed, camera.fixed)
+        opts = (global_mapper_options if cfg.mapper == "global" else mapper_options)(cfg, seed, camera.fixed)
+        run_mapper = pycolmap.global_mapping if cfg.mapper == "global" else pycolmap.incremental_mapping
         enough = int(np.ceil(cfg.retry_min_registered_ratio * n_images))
         best = None  # (registered, attempt, factor, recs, key)
         attempts = 0
@@ -278,7 +299,7 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
                     db.update_camera(c)
             out_dir = Path(tmp) / f"sparse{attempt}"
             out_dir.mkdir()
-            recs = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(out_dir), opts)
+            recs = run_mapper(str(db_path), str(image_dir), str(out_dir), opts)
             attempts += 1
             if recs:
                 # Largest model; ties go to the first index, so the choice is deterministic.
@@ -289,7 +310,7 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
             if best is not None and best[0] >= enough:
                 break
         if best is None:
-            raise InputError("SfM failed: incremental mapping found no model (no usable initial pair)")
+            raise InputError(f"SfM failed: {cfg.mapper} mapping found no model (no usable initial pair)")
         n_reg, attempt, factor, recs, key = best
         if attempt > 0:
             log.info("SfM kept attempt %d (focal %.2f x max(W, H)): %d of %d frames registered",
@@ -306,6 +327,33 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
             rec.write(str(export_dir))
             shutil.copyfile(db_path, Path(export_dir) / "database.db")
     return model
+
+
+def _two_view_geometries(graph: KeypointGraph, cam, tv_opts, cfg: SfmConfig):
+    """(geometry or None, pair, matches) of every pair with matches, in the graph's order.
+
+    Each pair's RANSAC is seeded and independent of the others, so ``verify_threads`` threads
+    (pycolmap releases the GIL) give the same geometries as one; the database is written by the
+    caller in pair order.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    import pycolmap
+
+    def one(i: int):
+        a, b = graph.pairs[i]
+        m = np.asarray(graph.matches[i], np.uint32).reshape(-1, 2)
+        if len(m) < cfg.verify_min_inliers:
+            return None, (a, b), m
+        p0 = graph.keypoints[int(a)].astype(np.float64) + 0.5
+        p1 = graph.keypoints[int(b)].astype(np.float64) + 0.5
+        # Without a prior focal this fits F and H only, so it does not depend on the focal
+        # guess and the retries can reuse these geometries.
+        return pycolmap.estimate_two_view_geometry(cam, p0, cam, p1, m, tv_opts), (a, b), m
+
+    todo = [i for i, m in enumerate(graph.matches) if len(m)]
+    with ThreadPoolExecutor(max(1, cfg.verify_threads)) as ex:
+        yield from ex.map(one, todo)
 
 
 def _colour_points(rec, image_of: dict[int, np.ndarray]) -> None:

@@ -35,11 +35,16 @@ class SfmConfig:
     max_gap: int = 20                     # labels cover every registered pair up to this gap
     window: int = 3                       # SfM pairs: every pair with gap <= window ...
     long_gaps: tuple[int, ...] = (5, 10, 15, 20)  # ... plus these gaps (those <= max_gap)
+    long_gap_step: int = 1                # ... from every k-th frame (keyframes); 3 loses long-gap labels (docs/sfm.md)
     # SIFT
     sift_contrast: float = 0.01           # low: endoscopic texture is faint (field notes)
     sift_max_keypoints: int = 4000
     sift_ratio: float = 0.8
     sift_mutual: bool = True
+    # batched: one exact float32 BLAS product per pair (same matches, docs/sfm.md "Speed");
+    # opencv: cv2.BFMatcher per pair in both directions (the original path)
+    sift_matching: Literal["batched", "opencv"] = "batched"
+    sift_threads: int = 2                 # batched: frames and pairs matched in this many threads
     mask_erode_px: int = 4                # FOV border eroded before detecting and labelling
     # DISK / ALIKED + LightGlue (lightglue.py); weights from endomix.weights
     lightglue_max_keypoints: int = 2048   # per frame, strongest inside the eroded FOV
@@ -66,6 +71,7 @@ class SfmConfig:
     init_focal_factor: float = 1.2        # initial f = factor * max(W, H) (COLMAP's default)
     verify_max_error_px: float = 3.0      # two-view geometric verification RANSAC threshold
     verify_min_inliers: int = 15
+    verify_threads: int = 2               # pairs verified in this many threads (same result as 1)
     min_num_matches: int = 15
     init_min_tri_angle: float = 4.0       # COLMAP default 16: forward motion has small baselines
     init_max_forward_motion: float = 0.999  # default 0.95 rejects the forward-moving initial pairs
@@ -74,6 +80,14 @@ class SfmConfig:
     tri_min_angle: float = 0.5            # default 1.5
     filter_min_tri_angle: float = 0.5     # default 1.5
     filter_max_reproj_error: float = 4.0
+    # incremental (COLMAP's mapper) or global (GLOMAP: rotation averaging, global positioning, one
+    # bundle adjustment); docs/sfm.md "Speed" compares them
+    mapper: Literal["incremental", "global"] = "incremental"
+    # incremental mapper: global BA when the model has grown by these ratios (COLMAP: 1.1, 1.1, 5);
+    # each new frame's local BA keeps the model accurate in between (docs/sfm.md "Speed")
+    ba_global_frames_ratio: float = 1.4
+    ba_global_points_ratio: float = 1.4
+    ba_global_max_refinements: int = 5
     # Retry: when the largest model registers fewer than ceil(ratio * frames), map again from each
     # of these initial focal factors (same database and seed) and keep the model with the most
     # frames. A focal guess far above an endoscope's wide-angle focal can make the mapper diverge
@@ -121,8 +135,20 @@ class SfmConfig:
             raise InputError(f"auto_cpu_matcher must be sift or one of {allowed}, got {self.auto_cpu_matcher!r}")
         if self.lightglue_max_keypoints < 8 or self.auto_cpu_max_keypoints < 8:
             raise InputError("lightglue_max_keypoints and auto_cpu_max_keypoints must be >= 8")
+        if self.sift_matching not in ("batched", "opencv"):
+            raise InputError(f"sift_matching must be batched or opencv, got {self.sift_matching!r}")
+        if self.sift_threads < 1 or self.verify_threads < 1:
+            raise InputError(f"sift_threads and verify_threads must be >= 1, got {self.sift_threads}, "
+                             f"{self.verify_threads}")
         if self.max_gap < 1:
             raise InputError(f"max_gap must be >= 1, got {self.max_gap}")
+        if self.mapper not in ("incremental", "global"):
+            raise InputError(f"mapper must be incremental or global, got {self.mapper!r}")
+        if self.ba_global_frames_ratio <= 1 or self.ba_global_points_ratio <= 1 or self.ba_global_max_refinements < 1:
+            raise InputError("ba_global_frames_ratio and ba_global_points_ratio must be > 1, "
+                             "ba_global_max_refinements >= 1")
+        if self.long_gap_step < 1:
+            raise InputError(f"long_gap_step must be >= 1 (1 = long gaps from every frame), got {self.long_gap_step}")
         if self.window < 1:
             raise InputError(f"window must be >= 1, got {self.window}")
         if self.cell_px <= 0:

@@ -160,16 +160,29 @@ def observed_in(model: SparseModel, point_ids: np.ndarray, frame_id: int) -> np.
     return ~np.isnan(observed_xy(model, point_ids, frame_id)[:, 0])
 
 
-def observed_xy(model: SparseModel, point_ids: np.ndarray, frame_id: int) -> np.ndarray:
-    """(N,2) the keypoint of point ``point_ids[i]`` in clip frame ``frame_id``; NaN where it has none."""
+def track_index(model: SparseModel) -> tuple[int, np.ndarray, np.ndarray]:
+    """The observations sorted by (point, frame): ``(stride, sorted keys, order)`` for :func:`observed_xy`.
+
+    Built once per model (labelling asks for two frames of every labelled pair).
+    """
     f = int(model.track_frames.max(initial=int(model.frame_ids.max(initial=0)))) + 1
     keys = model.track_point.astype(np.int64) * f + model.track_frames
     order = np.argsort(keys, kind="stable")
+    return f, keys[order], order
+
+
+def observed_xy(model: SparseModel, point_ids: np.ndarray, frame_id: int,
+                index: tuple[int, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(N,2) the keypoint of point ``point_ids[i]`` in clip frame ``frame_id``; NaN where it has none.
+
+    ``index`` is :func:`track_index` of the model (computed here when not given).
+    """
+    f, sorted_keys, order = index if index is not None else track_index(model)
     want = np.asarray(point_ids, np.int64) * f + int(frame_id)
-    pos = np.clip(np.searchsorted(keys[order], want), 0, max(len(keys) - 1, 0))
+    pos = np.clip(np.searchsorted(sorted_keys, want), 0, max(len(sorted_keys) - 1, 0))
     out = np.full((len(want), 2), np.nan)
-    if len(keys):
-        hit = keys[order][pos] == want
+    if len(sorted_keys):
+        hit = sorted_keys[pos] == want
         out[hit] = model.track_xy[order[pos[hit]]]
     return out
 
@@ -258,10 +271,11 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: SfmConfig, seed: int,
         pairs.append((a, b))
         pids.append(ids)
     pq = point_quality(model)
+    index = track_index(model)
     quality = []
     for (a, b), ids in zip(pairs, pids, strict=True):
-        kp_s = observed_xy(model, ids, int(model.frame_ids[a]))
-        kp_t = observed_xy(model, ids, int(model.frame_ids[b]))
+        kp_s = observed_xy(model, ids, int(model.frame_ids[a]), index)
+        kp_t = observed_xy(model, ids, int(model.frame_ids[b]), index)
         obs = ((~np.isnan(kp_s[:, 0])).astype(np.uint8) * OBSERVED_SOURCE
                | (~np.isnan(kp_t[:, 0])).astype(np.uint8) * OBSERVED_TARGET)
         quality.append({**{k: v[ids] for k, v in pq.items()}, "observed": obs,

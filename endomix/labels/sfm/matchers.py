@@ -64,12 +64,16 @@ class SiftMatcher:
     name = "sift"
 
     def __init__(self, contrast: float = 0.01, max_keypoints: int = 4000, ratio: float = 0.8,
-                 mutual: bool = True, erode_px: int = 4):
+                 mutual: bool = True, erode_px: int = 4, matching: str = "batched", threads: int = 2):
         self.contrast = contrast
         self.max_keypoints = max_keypoints
         self.ratio = ratio
         self.mutual = mutual
         self.erode_px = erode_px
+        # "batched": one BLAS product per pair gives both directions (match_descriptors_batched);
+        # "opencv": cv2.BFMatcher twice per pair (the original path, kept for comparison)
+        self.matching = matching
+        self.threads = threads  # batched: frames and pairs in this many threads
 
     def detect(self, img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Keypoints (N,2) float32 and descriptors (N,128) float32, duplicates removed."""
@@ -104,6 +108,39 @@ class SiftMatcher:
             keep &= best_back[t] == q
         return np.stack([q[keep], t[keep]], axis=1), (1.0 - ratio[keep]).astype(np.float32)
 
+    def match_descriptors_batched(self, d0: np.ndarray, d1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The same matches as :meth:`match_descriptors`, from BLAS products.
+
+        OpenCV's SIFT descriptors hold integers 0..255 (128 of them, L2 norm about 512), so every
+        dot product and squared distance is an integer below 2**24, exact in float32 whatever the
+        summation order: the distances equal BFMatcher's, the result does not depend on the BLAS
+        or its thread count. Each direction is one BLAS product with the norms fused in (``addmm``)
+        and one row reduction (top-2 for the ratio test, argmax for the mutual check), with no
+        DMatch objects.
+        """
+        import torch
+
+        if len(d0) < 2 or len(d1) < 2:
+            return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
+        a = torch.from_numpy(np.ascontiguousarray(d0, np.float32))
+        b = torch.from_numpy(np.ascontiguousarray(d1, np.float32))
+        na, nb = (a * a).sum(1, keepdim=True), (b * b).sum(1, keepdim=True)
+        one_a, one_b = torch.ones_like(na), torch.ones_like(nb)
+        # [a, 1] . [b, -|b|^2/2] = a.b - |b|^2/2 ranks the targets of each row like -|a - b|^2
+        # (half-integers below 2**20: still exact in float32)
+        top, idx = torch.topk(torch.cat([a, one_a], 1) @ torch.cat([b, -0.5 * nb], 1).T, 2, dim=1)
+        q = np.arange(len(d0), dtype=np.int64)
+        t = idx[:, 0].numpy().astype(np.int64)
+        d2 = na.numpy().astype(np.float64) - 2.0 * top.numpy().astype(np.float64)
+        dist = np.sqrt(np.maximum(d2, 0.0))
+        ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-12)
+        keep = ratio < self.ratio
+        if self.mutual:
+            # the reverse direction: the best source of each target, by a row reduction too
+            back = torch.cat([b, one_b], 1) @ torch.cat([a, -0.5 * na], 1).T
+            keep &= torch.argmax(back, dim=1).numpy().astype(np.int64)[t] == q
+        return np.stack([q[keep], t[keep]], axis=1), (1.0 - ratio[keep]).astype(np.float32)
+
     def match(self, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> MatchResult:
         """Match one pair (the DenseMatcher interface)."""
         k0, d0 = self.detect(img0, mask0)
@@ -114,13 +151,36 @@ class SiftMatcher:
     def keypoint_graph(self, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray],
                        pairs: np.ndarray) -> KeypointGraph:
         """Detect once per frame, match every pair: native keypoints, no merging needed."""
-        from endomix.labels.sfm.keypoints import KeypointGraph, unique_one_to_one
         from endomix.progress import progress
 
-        feats = [self.detect(f, m) for f, m in zip(frames, masks, strict=True)]
+        if self.matching == "opencv":
+            feats = [self.detect(f, m) for f, m in zip(frames, masks, strict=True)]
+            found = (self.match_descriptors(feats[a][1], feats[b][1])
+                     for a, b in progress(pairs, desc="sift match", total=len(pairs)))
+            return self._graph(feats, pairs, found)
+        # Pairs are independent and exact (match_descriptors_batched), so threads change no byte;
+        # one BLAS thread per worker: on a loaded 2-core machine, a parallel BLAS region per small
+        # product costs more in synchronisation than it gains.
+        from concurrent.futures import ThreadPoolExecutor
+
+        import torch
+
+        before = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with ThreadPoolExecutor(max(1, self.threads)) as ex:
+                feats = list(ex.map(self.detect, frames, masks))
+                found = ex.map(lambda p: self.match_descriptors_batched(feats[p[0]][1], feats[p[1]][1]), pairs)
+                return self._graph(feats, pairs, progress(found, desc="sift match", total=len(pairs)))
+        finally:
+            torch.set_num_threads(before)
+
+    @staticmethod
+    def _graph(feats, pairs: np.ndarray, found) -> KeypointGraph:
+        from endomix.labels.sfm.keypoints import KeypointGraph, unique_one_to_one
+
         matches, scores = [], []
-        for a, b in progress(pairs, desc="sift match", total=len(pairs)):
-            m, s = self.match_descriptors(feats[a][1], feats[b][1])
+        for m, s in found:
             keep = unique_one_to_one(m[:, 0], m[:, 1], s)
             matches.append(m[keep])
             scores.append(s[keep])
@@ -212,7 +272,7 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
         return HybridMatcher(make_matcher(replace(cfg, matcher="sift")), learned, cfg.hybrid_min_sift_matches)
     if cfg.matcher == "sift":
         return SiftMatcher(cfg.sift_contrast, cfg.sift_max_keypoints, cfg.sift_ratio, cfg.sift_mutual,
-                           cfg.mask_erode_px)
+                           cfg.mask_erode_px, cfg.sift_matching, cfg.sift_threads)
     if cfg.matcher == "loftr":
         from endomix.labels.sfm.loftr import LoftrMatcher
 

@@ -11,11 +11,19 @@ import numpy as np
 
 
 def sfm_pairs(n_frames: int, window: int = 3, long_gaps: tuple[int, ...] = (5, 10, 15, 20),
-              max_gap: int = 20) -> np.ndarray:
-    """(P,2) int32 pairs (i, j), i < j, sorted: gaps 1..window plus ``long_gaps`` up to ``max_gap``."""
-    gaps = sorted({g for g in range(1, window + 1)} | {g for g in long_gaps if g > 0})
+              max_gap: int = 20, long_step: int = 1) -> np.ndarray:
+    """(P,2) int32 pairs (i, j), i < j, sorted: gaps 1..window plus ``long_gaps`` up to ``max_gap``.
+
+    With ``long_step`` k > 1 the long-gap pairs start only at keyframes (frames i with i % k == 0):
+    they tie the tracks together for mapping, and the labels of every long-gap pair come from the
+    3D points by back-projection anyway, so matching them from every frame mostly repeats work.
+    """
+    short = set(range(1, window + 1))
+    gaps = sorted(short | {g for g in long_gaps if g > 0})
     gaps = [g for g in gaps if g <= max_gap]
-    out = [(i, i + g) for i in range(n_frames) for g in gaps if i + g < n_frames]
+    step = max(1, int(long_step))
+    out = [(i, i + g) for i in range(n_frames) for g in gaps
+           if i + g < n_frames and (g in short or i % step == 0)]
     if not out:
         return np.zeros((0, 2), np.int32)
     return np.array(sorted(out), dtype=np.int32)

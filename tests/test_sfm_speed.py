@@ -1,0 +1,124 @@
+"""The fast build-sfm paths (docs/sfm.md, "Speed"): keyframe pair graph, batched SIFT matching,
+global mapping and tuned BA, each checked against the original path or the simulator's truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from endomix.errors import InputError
+from endomix.labels.sfm.config import SfmConfig
+from endomix.labels.sfm.pairs import sfm_pairs
+
+
+def test_keyframe_pair_graph_keeps_the_window_and_thins_long_gaps():
+    dense = sfm_pairs(40, 3, (5, 10, 15, 20), 20)
+    assert np.array_equal(sfm_pairs(40, 3, (5, 10, 15, 20), 20, long_step=1), dense)
+    sparse = sfm_pairs(40, 3, (5, 10, 15, 20), 20, long_step=4)
+    gap = sparse[:, 1] - sparse[:, 0]
+    # every short pair is there, long ones start only at keyframes
+    assert {tuple(p) for p in dense[dense[:, 1] - dense[:, 0] <= 3]} <= {tuple(p) for p in sparse}
+    assert set(sparse[gap > 3, 0] % 4) == {0}
+    assert set(gap[gap > 3]) == {5, 10, 15, 20}
+    assert len(sparse) == 3 * 40 - 6 + sum(len(range(0, 40 - g, 4)) for g in (5, 10, 15, 20))
+    assert np.all(np.diff(sparse[:, 0] * 100 + sparse[:, 1]) > 0)  # sorted, unique
+    with pytest.raises(InputError, match="long_gap_step"):
+        SfmConfig(long_gap_step=0).validate()
+
+
+def test_batched_sift_matching_equals_opencv_bfmatcher(bladder_frames):
+    """Same matches and scores as the two BFMatcher passes, on real cystoscopy frames."""
+    from endomix.labels.sfm.matchers import SiftMatcher
+
+    imgs = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in bladder_frames[:3]]
+    mask = np.ones(imgs[0].shape[:2], bool)
+    sm = SiftMatcher(max_keypoints=1500)
+    feats = [sm.detect(im, mask) for im in imgs]
+    # the exactness argument: OpenCV SIFT descriptors are integers 0..255
+    assert all(np.array_equal(d, np.round(d)) and d.max() <= 255 for _, d in feats)
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        m0, s0 = sm.match_descriptors(feats[a][1], feats[b][1])
+        m1, s1 = sm.match_descriptors_batched(feats[a][1], feats[b][1])
+        assert len(m0) > 100
+        np.testing.assert_array_equal(m0, m1)
+        np.testing.assert_allclose(s0, s1, atol=1e-6)
+    none = np.zeros((1, 128), np.float32)
+    assert len(sm.match_descriptors_batched(none, feats[0][1])[0]) == 0
+    # the whole keypoint graph, threaded, equals the original per-pair path
+    pairs = np.array([[0, 1], [0, 2], [1, 2]], np.int32)
+    g0 = SiftMatcher(max_keypoints=1500, matching="opencv").keypoint_graph(imgs, [mask] * 3, pairs)
+    g1 = SiftMatcher(max_keypoints=1500, threads=2).keypoint_graph(imgs, [mask] * 3, pairs)
+    for k0, k1 in zip(g0.keypoints, g1.keypoints, strict=True):
+        np.testing.assert_array_equal(k0, k1)
+    for m0, m1 in zip(g0.matches, g1.matches, strict=True):
+        np.testing.assert_array_equal(m0, m1)
+
+
+@pytest.fixture(scope="module")
+def sim_graph(tmp_path_factory):
+    """A 24-frame 160 px simulated clip, its keyframe pair graph matched with batched SIFT."""
+    pytest.importorskip("endomix.simulate.api")
+    from endomix.labels.sfm.matchers import make_matcher, match_clip
+    from endomix.simulate.api import simulate
+    from endomix.simulate.config import SimulateConfig
+
+    sim = tmp_path_factory.mktemp("speed") / "sim"
+    simulate(sim, SimulateConfig(frames=24, size=160, seed=1, video=False), threads=1)
+    frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in sorted((sim / "frames").glob("*.png"))]
+    mask = cv2.imread(str(sim / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    cfg = SfmConfig(matcher="sift", max_gap=20, long_gap_step=3, init_focal_factor=0.35)
+    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
+    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
+                       cfg.mask_erode_px)
+    return sim, frames, mask, cfg, graph
+
+
+def _label_errors(sim, model, mask, cfg) -> tuple[np.ndarray, int]:
+    from endomix.geometry import backproject, bilinear_sample, erode_mask, project, relative_pose, transform
+    from endomix.labels.sfm.labels import label_model
+
+    lab = label_model(model, erode_mask(mask, cfg.mask_erode_px), cfg, seed=0)
+    K = np.loadtxt(sim / "K.txt")
+    depth = np.load(sim / "depth.npy")
+    T = np.load(sim / "cam_from_world.npy")
+    fid = model.frame_ids
+    errs = []
+    for (a, b), c in zip(lab.pairs, lab.correspondences, strict=True):
+        s, t = fid[a], fid[b]
+        z = bilinear_sample(depth[s], c[:, :2].astype(np.float64))
+        xy, _ = project(transform(relative_pose(T[s], T[t]), backproject(c[:, :2], z, K)), K)
+        errs.append(np.linalg.norm(xy - c[:, 2:], axis=1))
+    e = np.concatenate(errs)
+    return e[np.isfinite(e)], len(lab.pairs)
+
+
+@pytest.mark.parametrize("mapping", [{"mapper": "global"},
+                                     {"ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4}])
+def test_fast_mapping_registers_and_labels_accurately(sim_graph, mapping):
+    from endomix.labels.sfm.colmap import parse_camera, reconstruct
+
+    sim, frames, mask, cfg, graph = sim_graph
+    cfg = replace(cfg, **mapping)
+    cfg.validate()
+    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160), cfg, 0)
+    assert len(model.frame_ids) >= 22, len(model.frame_ids)
+    assert model.mean_reprojection_error < 1.0
+    e, n_pairs = _label_errors(sim, model, mask, cfg)
+    assert n_pairs >= 150 and len(e) > 3000, (n_pairs, len(e))
+    assert np.median(e) < 0.6, np.median(e)
+    assert np.percentile(e, 90) < 3.0, np.percentile(e, 90)
+
+
+def test_threaded_verification_gives_the_same_model(sim_graph):
+    from endomix.labels.sfm.colmap import parse_camera, reconstruct
+
+    sim, frames, mask, cfg, graph = sim_graph
+    cam = parse_camera("SIMPLE_RADIAL", 160, 160)
+    one = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, replace(cfg, verify_threads=1), 0)
+    two = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, replace(cfg, verify_threads=2), 0)
+    np.testing.assert_array_equal(one.frame_ids, two.frame_ids)
+    np.testing.assert_array_equal(one.cam_from_world, two.cam_from_world)
+    np.testing.assert_array_equal(one.points3D, two.points3D)
