@@ -99,7 +99,7 @@ def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> N
 
 # Named SIFT recipes (SfmConfig overrides) for --recipes; "before" is the path before issue 11.
 RECIPES = {
-    "before": {"sift_matching": "opencv", "long_gap_step": 1, "mapper": "incremental",
+    "before": {"sift_matching": "opencv", "verify_threads": 1, "long_gap_step": 1, "mapper": "incremental",
                "ba_global_frames_ratio": 1.1, "ba_global_points_ratio": 1.1},
     "after": {},
     "after-global": {"mapper": "global"},

@@ -173,4 +173,22 @@ def test_build_records_suspect_cameras_in_the_manifest_and_honours_mask(sim_grap
         g = f["clips"]["sim_c0000"]
         np.testing.assert_array_equal(g["fov_masks"][0].astype(bool), mask)
         prov = json.loads(g.attrs["provenance"])
+        g_frame_ids, g_K = g["frame_ids"][()], g["K"][0]
     assert prov["camera"]["mask"] == str(tmp_path / "mask.png")
+    # the exported COLMAP model reads back as the labelled one (re-labelling without re-mapping)
+    from endomix.labels.sfm.colmap import load_model
+
+    m = load_model(tmp_path / "ds" / "colmap" / "sim_c0000", 160, 160)
+    np.testing.assert_array_equal(m.frame_ids, g_frame_ids)
+    np.testing.assert_allclose(m.K, g_K, atol=1e-9)
+    with pytest.raises(InputError, match="no COLMAP model"):
+        load_model(tmp_path, 160, 160)
+
+
+def test_cli_fov_deg_and_mask_errors_are_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+
+    r = CliRunner().invoke(app, ["build-sfm", str(tmp_path), "--out", str(tmp_path / "o"), "--fov-deg", "120"])
+    assert r.exit_code == 2 and "--fov-deg must be MIN:MAX" in r.output and len(r.output.strip().splitlines()) == 1
