@@ -103,7 +103,7 @@ RECIPES = {
                "ba_global_frames_ratio": 1.1, "ba_global_points_ratio": 1.1},
     "after": {},
     "after-global": {"mapper": "global"},
-    "after-dense": {"long_gap_step": 1},
+    "after-keyframes": {"long_gap_step": 3},
 }
 
 
