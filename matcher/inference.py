@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.geometry import erode_mask, scale_points
 from endomix.imagefiles import imread
+from endomix.paths import natural_sorted
 
 log = logging.getLogger(__name__)
 
@@ -220,16 +220,6 @@ def fov_mask_for(img: np.ndarray, mask: np.ndarray | None, mode: str) -> np.ndar
     from endomix.labels.sources import estimate_fov_mask
 
     return estimate_fov_mask(img)
-
-
-def natural_sorted(paths: list[Path]) -> list[Path]:
-    """Paths sorted by name with digit runs compared as numbers (frame_9 before frame_10)."""
-
-    def key(p: Path) -> tuple:
-        parts = re.split(r"(\d+)", p.name)
-        return tuple((0, int(s), "") if i % 2 else (1, 0, s.lower()) for i, s in enumerate(parts))
-
-    return sorted(paths, key=key)
 
 
 def sequence_images(folder: str | Path) -> list[Path]:

@@ -25,6 +25,7 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.imagefiles import imread, video_path
+from endomix.paths import natural_key
 
 log = logging.getLogger(__name__)
 
@@ -33,13 +34,6 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 BACKENDS = ("auto", "opencv", "pyav")
 
 DecodePredicate = Callable[[int], bool] | None
-
-
-def natural_key(name: str) -> tuple:
-    """Sort key that orders the numbers inside a name numerically: ``f2.png`` before ``f10.png``."""
-    parts = re.split(r"(\d+)", name)
-    # re.split with a group alternates text and digits, so positions never mix str and int.
-    return tuple(int(p) if i % 2 else p.lower() for i, p in enumerate(parts)), name
 
 
 FRAME_STEM = re.compile(r"^(.*?)(\d+)$")

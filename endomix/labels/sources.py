@@ -30,16 +30,13 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.imagefiles import imread, video_path
+from endomix.ingest.fov import detect_fov
+from endomix.paths import natural_key
 
 log = logging.getLogger(__name__)
 
 VIDEO_EXTS = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".mpg", ".mpeg", ".webm", ".wmv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
-def _natural_key(name: str) -> tuple:
-    parts = re.split(r"(\d+)", name)
-    return tuple(int(p) if i % 2 else p.lower() for i, p in enumerate(parts)), name
 
 
 def _safe(name: str) -> str:
@@ -49,7 +46,7 @@ def _safe(name: str) -> str:
 
 def _images_in(folder: Path) -> list[Path]:
     files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS]
-    return sorted(files, key=lambda p: _natural_key(p.name))
+    return sorted(files, key=lambda p: natural_key(p.name))
 
 
 def _is_clip_folder(p: Path) -> bool:
@@ -184,29 +181,16 @@ def _read_video_frame(path: str, index: int) -> np.ndarray:
     return _to_rgb(frame)
 
 
-def estimate_fov_mask(img: np.ndarray, threshold: int = 12) -> np.ndarray:
-    """Field of view of an endoscopic frame: the largest bright-enough region, holes filled.
+def estimate_fov_mask(img: np.ndarray) -> np.ndarray:
+    """Field of view of one endoscopic frame, by the clip detector (:func:`endomix.ingest.fov.detect_fov`).
 
-    Pixels whose brightest channel exceeds ``threshold`` are candidates; a morphological opening
-    removes noise in the black border, the largest connected component is kept and its holes (dark
-    lumen) are filled. Returns a full mask if that leaves less than 10% of the frame.
+    A single frame gives no temporal statistics, so this is the detector's darkness-only mask (the
+    black border cut away, the largest lit region kept, its holes filled). Returns a full mask if
+    that leaves less than 10% of the frame (a dark frame must not lose its content).
     """
-    h, w = img.shape[:2]
-    cand = (img.max(axis=2) > threshold).astype(np.uint8)
-    k = max(3, (min(h, w) // 100) | 1)
-    cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    n, labels, st, _ = cv2.connectedComponentsWithStats(cand, connectivity=8)
-    if n <= 1:
-        return np.ones((h, w), bool)
-    big = 1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA]))
-    comp = (labels == big).astype(np.uint8)
-    # Fill holes: everything not reachable from the border through background is inside.
-    contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    filled = np.zeros_like(comp)
-    cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
-    mask = filled.astype(bool)
+    mask = detect_fov(np.asarray(img)[None]).mask
     if mask.mean() < 0.1:
-        return np.ones((h, w), bool)
+        return np.ones(img.shape[:2], bool)
     return mask
 
 

@@ -95,12 +95,6 @@ def get_reader(name: str) -> SequenceReader:
 # ---- helpers shared by the readers -------------------------------------------------------------
 
 
-def natural_key(name: str) -> tuple:
-    """Sort key that orders frame_2 before frame_10."""
-    parts = re.split(r"(\d+)", name)
-    return tuple(int(p) if i % 2 else p.lower() for i, p in enumerate(parts))
-
-
 def numbered_files(folder: Path, pattern: str) -> dict[int, Path]:
     """Files in ``folder`` whose name matches ``pattern`` (a regex with one integer group), by number."""
     rx = re.compile(pattern)
