@@ -36,6 +36,9 @@ from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.geometry import erode_mask, scale_points
 from endomix.imagefiles import imread
+from endomix.labels.sfm.config import SfmConfig
+from endomix.labels.sfm.matchers import MatchResult as SfmMatchResult
+from endomix.labels.sfm.matchers import register_seed_matcher
 from endomix.paths import natural_sorted
 
 log = logging.getLogger(__name__)
@@ -570,11 +573,17 @@ class EndoMatcherSeedMatcher:
         """Match one pair; returns build-sfm's MatchResult (xy0, xy1, scores) in original pixels."""
         r = match_pair(self.model, img0, img1, self.cfg, mask0, mask1)
         keep = r.inlier_mask
-        try:
-            from endomix.labels.sfm.matchers import MatchResult as SfmMatchResult
-        except ImportError:  # build-sfm absent: our MatchResult has the same three fields first
-            return r
         return SfmMatchResult(r.xy0[keep], r.xy1[keep], r.scores[keep])
+
+
+def _seed_matcher(cfg: SfmConfig) -> EndoMatcherSeedMatcher:
+    """build-sfm's factory for ``--matcher endomatcher``: the checkpoint is ``cfg.weights``."""
+    if not cfg.weights:
+        raise InputError("--matcher endomatcher needs --checkpoint PATH (a checkpoint from `endomix train`)")
+    return EndoMatcherSeedMatcher(cfg.weights, device=cfg.device)
+
+
+register_seed_matcher("endomatcher", _seed_matcher)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -32,7 +32,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -1081,18 +1080,3 @@ def train(
         raise InputError("no training data: pass one or more datasets with --data")
     trainer = Trainer(cfg, [Path(d) for d in data], Path(out), options or RunOptions(), model)
     return trainer.run()
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``python -m matcher.train`` (e.g. under torchrun): the options of ``endomix train``."""
-    import typer
-
-    from endomix.cli.train import register
-
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    register(app)
-    app(args=argv if argv is not None else sys.argv[1:], prog_name="python -m matcher.train")
-
-
-if __name__ == "__main__":
-    main()

@@ -449,3 +449,17 @@ def test_endomatcher_slot_is_looked_up_lazily():
     else:
         with pytest.raises(InputError, match="provided by matcher.inference"):
             make_matcher(SfmConfig(matcher="endomatcher", weights="x.pt"))
+
+
+def test_labels_package_does_not_import_matcher():
+    """Data flows labels -> matcher: importing the seed-matcher registry must not import matcher/."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, endomix.labels.sfm.matchers, endomix.labels.sfm.build; "
+            "print(sorted(m for m in sys.modules if m == 'matcher' or m.startswith('matcher.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout

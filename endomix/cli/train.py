@@ -1,4 +1,4 @@
-"""`endomix train`: train EndoMatcher with a staged recipe (also `torchrun ... -m matcher.train`)."""
+"""`endomix train`: train EndoMatcher with a staged recipe (also `torchrun ... -m endomix train`)."""
 
 from __future__ import annotations
 
@@ -87,7 +87,7 @@ def register(app: typer.Typer) -> None:
 
         Example: endomix train --config pipelines/train_demo.toml --data data/synthetic --out runs/demo
 
-        Several processes: torchrun --nproc_per_node 4 -m matcher.train --config ... --data ... --out ...
+        Several processes: torchrun --nproc_per_node 4 -m endomix train --config ... --data ... --out ...
         """
         from endomix.errors import InputError
 

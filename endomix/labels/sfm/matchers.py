@@ -9,8 +9,8 @@ pairwise ``match`` for callers that want it.
 
 ``make_matcher(cfg)`` is the registry: ``sift``, ``disk-lightglue`` and ``aliked-lightglue``
 (kornia, in ``lightglue.py``; native keypoints like SIFT), ``loftr`` (kornia, in ``loftr.py``) and
-``endomatcher``, which is looked up lazily in ``matcher.inference.EndoMatcherSeedMatcher`` (a class
-whose constructor takes a checkpoint path) so this package does not depend on the model code.
+``endomatcher``, which ``matcher.inference`` registers through :func:`register_seed_matcher` (the
+module is imported by name on first use) so this package does not depend on the model code.
 ``choose_matcher`` resolves the default ``auto`` for the device at hand (docs/sfm.md, "Choosing the
 seed").
 """
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import importlib
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
@@ -283,22 +283,36 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
         from endomix.labels.sfm.loftr import LoftrMatcher
 
         return LoftrMatcher.from_config(cfg, device)
-    if cfg.matcher == "endomatcher":
-        return _endomatcher(cfg)
+    if cfg.matcher in _SEED_PROVIDERS or cfg.matcher in _SEED_FACTORIES:
+        return _registered(cfg.matcher, cfg)
     raise InputError(f"unknown matcher {cfg.matcher!r}; use auto, sift, disk-lightglue, aliked-lightglue, loftr "
                      "or endomatcher")
 
 
-def _endomatcher(cfg: SfmConfig) -> DenseMatcher:
-    try:
-        mod = importlib.import_module("matcher.inference")
-        cls = mod.EndoMatcherSeedMatcher
-    except (ImportError, AttributeError):
-        raise InputError("the endomatcher matcher needs a trained checkpoint and is provided by "
-                         "matcher.inference, which this install lacks; use --matcher loftr or sift") from None
-    if not cfg.weights:
-        raise InputError("--matcher endomatcher needs --checkpoint PATH (a checkpoint from `endomix train`)")
-    return cls(cfg.weights, device=cfg.device)
+# Seed matchers provided outside this package (the trained EndoMatcher lives in matcher/, downstream of
+# the labels). They register a factory ``cfg -> DenseMatcher`` here when their module is imported; the
+# labels package names the module only as a string, imported on first use, so importing it never
+# imports matcher/ (data flows labels -> matcher, not back).
+_SEED_FACTORIES: dict[str, Callable[[SfmConfig], DenseMatcher]] = {}
+_SEED_PROVIDERS: dict[str, str] = {"endomatcher": "matcher.inference"}
+
+
+def register_seed_matcher(name: str, factory: Callable[[SfmConfig], DenseMatcher]) -> None:
+    """Make ``--matcher NAME`` build its seed matcher with ``factory(cfg)`` (called by the provider module)."""
+    _SEED_FACTORIES[name] = factory
+
+
+def _registered(name: str, cfg: SfmConfig) -> DenseMatcher:
+    if name not in _SEED_FACTORIES:
+        provider = _SEED_PROVIDERS[name]
+        try:
+            importlib.import_module(provider)
+        except ImportError:
+            pass
+        if name not in _SEED_FACTORIES:
+            raise InputError(f"the {name} matcher needs a trained checkpoint and is provided by "
+                             f"{provider}, which this install lacks; use --matcher loftr or sift")
+    return _SEED_FACTORIES[name](cfg)
 
 
 def match_clip(matcher: object, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray], pairs: np.ndarray,
