@@ -419,6 +419,22 @@ def test_distortion_projection_matches_opencv():
         np.testing.assert_allclose(z, pts[:, 2])
 
 
+def test_fisheye_projection_matches_opencv_and_round_trips():
+    """Any COLMAP model projects through pycolmap: OPENCV_FISHEYE agrees with cv2.fisheye, and
+    unproject inverts project (integer pixel centres on both sides)."""
+    from endomix.labels.sfm.colmap import project, unproject
+
+    rng = np.random.default_rng(1)
+    pts = np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(1, 3, 50)]
+    K = np.array([[120.0, 0, 95.5], [0, 118.0, 90.0], [0, 0, 1]])
+    dist = np.array([0.05, -0.01, 0.002, -0.001])
+    xy, z = project(pts, "OPENCV_FISHEYE", K, dist)
+    ref, _ = cv2.fisheye.projectPoints(pts[:, None], np.zeros(3), np.zeros(3), K, dist)
+    np.testing.assert_allclose(xy, ref[:, 0], atol=1e-6)
+    np.testing.assert_allclose(z, pts[:, 2])
+    np.testing.assert_allclose(unproject(xy, "OPENCV_FISHEYE", K, dist), pts[:, :2] / pts[:, 2:], atol=1e-8)
+
+
 def test_doctor_reports_each_check_as_json():
     from typer.testing import CliRunner
 

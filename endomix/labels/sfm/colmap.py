@@ -4,7 +4,9 @@ COLMAP puts pixel centres at +0.5; our convention (docs/conventions.md) puts the
 coordinates. This module adds 0.5 to keypoints written to the database and subtracts it from
 everything read back (observations, principal point), and nowhere else in the toolkit does that.
 What comes out is a plain-numpy :class:`SparseModel`: poses as cam_from_world 4x4, K in our
-convention plus the distortion parameters of the camera model.
+convention plus the distortion parameters of the camera model. :func:`project`, :func:`unproject`
+and :func:`distort_normalized` run any COLMAP camera model through ``pycolmap.Camera`` (the
+labelling projects with them), so COLMAP's distortion maths exists only in COLMAP.
 """
 
 from __future__ import annotations
@@ -86,6 +88,75 @@ def colmap_params(model: str, K: np.ndarray, dist: np.ndarray) -> list[float]:
     if model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
         return [float(K[0, 0]), cx, cy, *d]
     return [float(K[0, 0]), float(K[1, 1]), cx, cy, *d]
+
+
+def _normalised_camera(model: str, dist: np.ndarray):
+    """A pycolmap.Camera of any COLMAP ``model`` with unit focal length, principal point 0 and the
+    model's extra parameters ``dist`` (empty = no distortion): its img_from_cam is the model's
+    distortion of normalised coordinates, cam_from_img its inverse.
+
+    K is applied outside (in numpy, our convention) rather than through COLMAP's focal and principal
+    point: a K whose fx != fy or with skew is applied as given, whatever focal layout the model has,
+    and no pixel-centre shift enters (normalised coordinates have none).
+    """
+    import pycolmap
+
+    dist = np.asarray(dist, np.float64).reshape(-1)
+    try:
+        # Width and height do not enter img_from_cam / cam_from_img.
+        cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, 1, 1)
+    except Exception as e:  # pycolmap's own error type for an unknown model name
+        raise ValueError(f"camera model {model} is not a COLMAP camera model") from e
+    params = np.asarray(cam.params, np.float64).copy()
+    ei = list(cam.extra_params_idxs())
+    if len(dist) not in (0, len(ei)):
+        raise ValueError(f"camera model {model} has {len(ei)} distortion parameters, got {len(dist)}")
+    params[list(cam.focal_length_idxs())] = 1.0
+    params[list(cam.principal_point_idxs())] = 0.0
+    params[ei] = dist if len(dist) else 0.0
+    cam.params = params
+    return cam
+
+
+def distort_normalized(u: np.ndarray, v: np.ndarray, model: str,
+                       dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Apply a COLMAP camera model's distortion to normalised image coordinates ``(u, v)``
+    (``pycolmap.Camera.img_from_cam``; any COLMAP model, fisheye ones included)."""
+    u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
+    if u.size == 0:
+        return u.copy(), v.copy()
+    p = np.stack([u.reshape(-1), v.reshape(-1), np.ones(u.size)], axis=1)
+    with np.errstate(invalid="ignore"):
+        d = np.asarray(_normalised_camera(model, dist).img_from_cam(p, check_cheirality=False), np.float64)
+    return d[:, 0].reshape(u.shape), d[:, 1].reshape(v.shape)
+
+
+def project(points_cam: np.ndarray, model: str, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (N,3) to pixels (N,2) through a COLMAP camera ``model``, and z-depths (N,).
+
+    ``K`` and the returned pixels are in our convention (integer pixel centres). Points behind the
+    camera are projected too, through ``(x/z, y/z)``: callers keep ``z > 0``.
+    """
+    p = np.asarray(points_cam, np.float64).reshape(-1, 3)
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = p[:, 0] / z, p[:, 1] / z
+    ud, vd = distort_normalized(u, v, model, dist)
+    x = K[0, 0] * ud + K[0, 1] * vd + K[0, 2]
+    y = K[1, 1] * vd + K[1, 2]
+    return np.stack([x, y], axis=1), z
+
+
+def unproject(xy: np.ndarray, model: str, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Pixels (N,2) in our convention to undistorted normalised camera coordinates (N,2), the rays
+    ``(x, y, 1)`` (``pycolmap.Camera.cam_from_img``); the inverse of :func:`project`."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    if not len(xy):
+        return np.zeros((0, 2))
+    K = np.asarray(K, np.float64)
+    vd = (xy[:, 1] - K[1, 2]) / K[1, 1]
+    ud = (xy[:, 0] - K[0, 2] - K[0, 1] * vd) / K[0, 0]
+    return np.asarray(_normalised_camera(model, dist).cam_from_img(np.stack([ud, vd], axis=1)), np.float64)
 
 
 @dataclass

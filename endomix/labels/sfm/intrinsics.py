@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.labels.sfm.labels import distort_normalized
+from endomix.labels.sfm.colmap import distort_normalized
 
 DEFAULT_FOV_DEG = (60.0, 170.0)
 

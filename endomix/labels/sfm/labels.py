@@ -25,7 +25,8 @@ frame as the source) a 3D point becomes a correspondence when it is
 Pairs left with fewer than ``min_corr_per_pair`` correspondences are dropped and counted.
 
 The stored coordinates are the points' projections through the full camera model, distortion
-included, so they are in the pixels of the stored (distorted) frames.
+included (COLMAP's own projection, :func:`endomix.labels.sfm.colmap.project`), so they are in the
+pixels of the stored (distorted) frames.
 """
 
 from __future__ import annotations
@@ -37,42 +38,17 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from endomix.geometry import inside_mask, project, transform
+from endomix.labels.sfm import colmap
 from endomix.labels.sfm.colmap import SparseModel
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.pairs import label_pairs
 from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET
 
 
-def distort_normalized(u: np.ndarray, v: np.ndarray, model: str,
-                       dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Apply a COLMAP camera model's distortion to normalised image coordinates."""
-    if model == "PINHOLE" or len(dist) == 0:
-        return u, v
-    r2 = u * u + v * v
-    if model in ("SIMPLE_RADIAL", "RADIAL"):
-        radial = dist[0] * r2 + (dist[1] * r2 * r2 if model == "RADIAL" else 0.0)
-        return u * (1 + radial), v * (1 + radial)
-    if model == "OPENCV":
-        k1, k2, p1, p2 = dist[:4]
-        radial = k1 * r2 + k2 * r2 * r2
-        uv = u * v
-        du = u * radial + 2 * p1 * uv + p2 * (r2 + 2 * u * u)
-        dv = v * radial + 2 * p2 * uv + p1 * (r2 + 2 * v * v)
-        return u + du, v + dv
-    raise ValueError(f"camera model {model} is not supported for labelling")
-
-
 def project_with_distortion(points_cam: np.ndarray, K: np.ndarray, model: str,
                             dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points (N,3) to distorted pixels (N,2) and z-depths (N,)."""
-    p = np.asarray(points_cam, np.float64)
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = p[:, 0] / z, p[:, 1] / z
-    ud, vd = distort_normalized(u, v, model, np.asarray(dist, np.float64))
-    x = K[0, 0] * ud + K[0, 1] * vd + K[0, 2]
-    y = K[1, 1] * vd + K[1, 2]
-    return np.stack([x, y], axis=1), z
+    """Camera-frame points (N,3) to distorted pixels (N,2) and z-depths (N,), through COLMAP's model."""
+    return colmap.project(points_cam, model, K, dist)
 
 
 def observed_near(track_point: np.ndarray, track_frames: np.ndarray, n_points: int, frame_id: int,
