@@ -19,7 +19,7 @@ are all-reduced (each rank's sum over its points, divided by the global point co
 exactly the gradients of the global batch; ordinary steps go through DDP with the loss scaled so
 that DDP's averaging also yields the global ``sum_d w_d L_d``.
 
-Run with ``endomix train`` or, for several processes, ``torchrun --nproc_per_node N -m matcher.train``
+Run with ``endomix train`` or, for several processes, ``torchrun --nproc_per_node N -m endomix train``
 (same options). Randomness: the sampler and the items derive from ``(seed, epoch, ...)``, the global
 torch generator is re-seeded from ``(seed, global step, rank)`` before every step; so a run resumed
 from ``last.pt`` continues exactly as if it had never stopped.
