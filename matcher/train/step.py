@@ -1,0 +1,211 @@
+"""One optimiser step, with or without MGDA (:func:`train_step`); see the package docstring and
+docs/training.md for how the per-task gradients are combined.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.distributed as tdist
+from torch import Tensor, nn
+
+from matcher.loss import LossConfig, rmsr_loss
+from matcher.mgda import mgda_weights, task_gradients
+from matcher.train.config import StageConfig
+from matcher.train.distributed import DistContext, all_reduce_sum
+from matcher.train.optim import trainable_parameters
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class MGDAState:
+    """The last MGDA weights per domain (NaN = never solved), reused between solves."""
+
+    weights: Tensor
+    noted_single: bool = False
+
+    @classmethod
+    def fresh(cls, n_domains: int) -> MGDAState:
+        return cls(torch.full((n_domains,), float("nan"), dtype=torch.float64))
+
+
+@dataclass
+class StepContext:
+    """What :func:`train_step` needs besides the batch."""
+
+    model: nn.Module  # the module itself (never the DDP wrapper)
+    ddp: nn.Module | None  # the DDP wrapper, for ordinary steps of a distributed run
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    stage: StageConfig
+    loss_cfg: LossConfig
+    n_domains: int
+    dist: DistContext
+    bf16: bool = False
+
+
+@dataclass
+class StepResult:
+    """Figures of one step (global over ranks)."""
+
+    loss: float
+    task_losses: dict[int, float]
+    weights: dict[int, float]
+    lr: float
+    mgda_solved: bool
+    points: int
+
+
+def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, Tensor) else v) for k, v in batch.items()}
+
+
+def _forward_loss(net: nn.Module, batch: dict[str, Any], ctx: StepContext):
+    amp = torch.bfloat16 if ctx.bf16 else None
+    desc_s, desc_t = net(batch["image_s"], batch["image_t"], amp_dtype=amp)
+    return rmsr_loss(
+        desc_s,
+        desc_t,
+        batch["pts_s"],
+        batch["pts_t"],
+        valid=batch["valid"],
+        mask_t=batch["mask_t"],
+        mask_s=batch["mask_s"],
+        cfg=ctx.loss_cfg,
+        groups=batch["domain"],
+        n_groups=ctx.n_domains,
+    )
+
+
+def _task_sums(out, domains: Tensor, n_domains: int) -> tuple[Tensor, Tensor]:
+    """Per domain: the sum of kept per-point losses (differentiable) and the number of kept points."""
+    kept = out.kept.float()
+    s = torch.zeros(n_domains, device=kept.device).index_add(0, domains, (out.per_point * kept).sum(1))
+    n = torch.zeros(n_domains, device=kept.device).index_add(0, domains, kept.sum(1))
+    return s, n
+
+
+def _needs_solve(state: MGDAState, tasks: list[int], step: int, every: int) -> bool:
+    if step % every == 0:
+        return True
+    w = state.weights[tasks]
+    return bool(torch.isnan(w).any() or w.sum() <= 0)
+
+
+def _combined_grad(grads: list[Tensor], w: Tensor, params: list[nn.Parameter]) -> None:
+    """Write ``sum_d w_d g_d`` (flat per-task gradients) into the parameters' ``.grad``."""
+    flat = torch.zeros_like(grads[0])
+    for wi, g in zip(w.tolist(), grads, strict=False):
+        flat.add_(g, alpha=wi)
+    off = 0
+    for p in params:
+        n = p.numel()
+        p.grad = flat[off : off + n].view_as(p).to(p.dtype)
+        off += n
+
+
+def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in_stage: int) -> StepResult:
+    """One optimiser step on one (local share of a) batch; returns global figures.
+
+    Task weights: MGDA on the domains present in the global batch (solved every ``mgda_every``
+    steps, reused otherwise; weight 1 when a single domain is present), or, without MGDA, the plain
+    mean over every kept point of the batch.
+    """
+    dist = ctx.dist
+    params = trainable_parameters(ctx.model)
+    ctx.model.train()
+    batch = _to_device(batch, dist.device)
+    domains = batch["domain"].long()
+    # Domains with labelled points in the global batch, known before the forward pass, so every
+    # rank takes the same branch (MGDA solve or not) and runs the same collectives.
+    present = torch.zeros(ctx.n_domains, device=dist.device).index_add(
+        0, domains, batch["valid"].float().sum(1)
+    )
+    tasks = torch.nonzero(all_reduce_sum(present, dist) > 0).flatten().tolist()
+    use_mgda = ctx.stage.mgda and len(tasks) > 1
+    if ctx.stage.mgda and len(tasks) == 1 and not mgda.noted_single:
+        log.debug("MGDA: a batch with a single domain (%d) trains with weight 1; noted once", tasks[0])
+        mgda.noted_single = True
+    solve = use_mgda and _needs_solve(mgda, tasks, step_in_stage, ctx.stage.mgda_every)
+    net = ctx.model if (solve or ctx.ddp is None) else ctx.ddp
+    ctx.optimizer.zero_grad(set_to_none=True)
+    out = _forward_loss(net, batch, ctx)
+    s_local, n_local = _task_sums(out, domains, ctx.n_domains)
+    n_global = all_reduce_sum(n_local.detach().clone(), dist)
+    s_global = all_reduce_sum(s_local.detach().clone(), dist)
+    loss_d = s_global / n_global.clamp(min=1.0)
+    if use_mgda:
+        if solve:
+            w_t = _solve_and_step_grads(ctx, s_local, n_local, n_global, loss_d, tasks, params, mgda)
+        else:
+            w_t = mgda.weights[tasks].float()
+            w_t = w_t / w_t.sum()
+        weights = dict(zip(tasks, w_t.tolist(), strict=False))
+    else:
+        weights = {t: 1.0 for t in tasks} if len(tasks) == 1 else {}
+    if not (use_mgda and solve):
+        if weights:
+            w_full = torch.zeros(ctx.n_domains, device=dist.device)
+            for t, wv in weights.items():
+                w_full[t] = wv
+            local = (w_full * s_local / n_global.clamp(min=1.0)).sum()
+        else:  # plain mean over every kept point of the global batch
+            local = s_local.sum() / n_global.sum().clamp(min=1.0)
+        # DDP averages gradients over ranks; scaling by the world size makes that the global sum.
+        (local * dist.world_size).backward()
+    if ctx.stage.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(params, ctx.stage.grad_clip)
+    ctx.optimizer.step()
+    lr = float(ctx.optimizer.param_groups[0]["lr"])
+    ctx.scheduler.step()
+    if weights:
+        total = sum(weights[t] * float(loss_d[t]) for t in tasks)
+    else:
+        total = float(s_global.sum() / n_global.sum().clamp(min=1.0))
+    return StepResult(
+        loss=total,
+        task_losses={t: float(loss_d[t]) for t in tasks},
+        weights=weights,
+        lr=lr,
+        mgda_solved=bool(use_mgda and solve),
+        points=int(n_global.sum()),
+    )
+
+
+def _solve_and_step_grads(
+    ctx: StepContext,
+    s_local: Tensor,
+    n_local: Tensor,
+    n_global: Tensor,
+    loss_d: Tensor,
+    tasks: list[int],
+    params: list[nn.Parameter],
+    mgda: MGDAState,
+) -> Tensor:
+    """Per-task gradients (all-reduced), MGDA weights, and the combined gradient in ``.grad``.
+
+    Each rank differentiates its own sum of the task's kept losses divided by the global count of
+    kept points, so the all-reduced sum is the gradient of the global task mean. Tasks absent from
+    this rank contribute zeros without a backward pass.
+    """
+    dist = ctx.dist
+    local_tasks = [t for t in tasks if float(n_local[t]) > 0]
+    losses = [s_local[t] / n_global[t].clamp(min=1.0) for t in local_tasks]
+    by_task = dict(
+        zip(local_tasks, task_gradients(losses, params, retain_graph=False) if losses else [], strict=False)
+    )
+    numel = sum(p.numel() for p in params)
+    grads = [
+        all_reduce_sum(by_task[t] if t in by_task else torch.zeros(numel, device=dist.device), dist)
+        for t in tasks
+    ]
+    w = mgda_weights(grads, losses=loss_d[tasks], normalization=ctx.stage.mgda_normalization)
+    if dist.distributed:  # identical inputs give identical weights; broadcast anyway against float drift
+        tdist.broadcast(w, src=0)
+    mgda.weights[tasks] = w.double().cpu()
+    _combined_grad(grads, w, params)
+    return w
