@@ -47,6 +47,7 @@ from matcher.train.distributed import (
     init_distributed,
     parameter_fingerprint,
     resolve_device,
+    shutdown_distributed,
 )
 from matcher.train.loop import Progress, Trainer, TrainResult, train, training_state
 from matcher.train.optim import build_optimizer, build_scheduler, lr_factor, set_backbone_frozen, trainable_parameters
@@ -74,6 +75,7 @@ __all__ = [
     "check_ranks_agree",
     "config_json",
     "init_distributed",
+    "shutdown_distributed",
     "load_model_from_checkpoint",
     "load_train_config",
     "lr_factor",

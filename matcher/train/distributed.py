@@ -60,6 +60,14 @@ def init_distributed(device: str) -> DistContext:
     return DistContext(rank=rank, world_size=world, local_rank=local, device=dev)
 
 
+def shutdown_distributed(ctx: DistContext) -> None:
+    """Tear the process group down once every rank is done. Left to interpreter exit, gloo's threads
+    can be destroyed while still joinable ("terminate called without an active exception", SIGABRT)."""
+    if ctx.distributed and tdist.is_initialized():
+        tdist.barrier()
+        tdist.destroy_process_group()
+
+
 def all_reduce_sum(t: Tensor, ctx: DistContext) -> Tensor:
     """Sum a tensor over ranks (in place; a no-op in a single process)."""
     if ctx.distributed:

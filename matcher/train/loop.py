@@ -34,7 +34,7 @@ from matcher.loss import LossConfig
 from matcher.model import build_model, config_dict, count_parameters
 from matcher.train.config import SELECT_METRIC, RunOptions, StageConfig, TrainConfig, config_json, model_config
 from matcher.train.data import StageData, build_stage_data
-from matcher.train.distributed import DistContext, check_ranks_agree, init_distributed
+from matcher.train.distributed import DistContext, check_ranks_agree, init_distributed, shutdown_distributed
 from matcher.train.optim import build_optimizer, build_scheduler, set_backbone_frozen
 from matcher.train.step import MGDAState, StepContext, StepResult, train_step
 from matcher.train.validation import validate
@@ -218,6 +218,7 @@ class Trainer:
                 self.writer.close()
         if self.dist.distributed:
             check_ranks_agree(self.model, self.dist)
+            shutdown_distributed(self.dist)
         log.info("training finished in %.1f s (%d steps)", time.time() - t0, self.progress.global_step)
         ck = {k: str(self.out / f"{k}.pt") for k in ("last", "best") if (self.out / f"{k}.pt").exists()}
         return TrainResult(
