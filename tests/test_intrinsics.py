@@ -97,18 +97,12 @@ def test_read_mask_resizes_same_aspect_and_refuses_others(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def sim_graph(tmp_path_factory):
-    """The simulator's 24-frame 160 px clip (true f = 54 px, FOV 110 deg), SIFT-matched once."""
-    pytest.importorskip("endomix.simulate.api")
+def sim_graph(sim24):
+    """The shared 24-frame 160 px simulated clip (true f = 54 px, FOV 110 deg), SIFT-matched once."""
     from endomix.labels.sfm.matchers import make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
-    from endomix.simulate.api import simulate
-    from endomix.simulate.config import SimulateConfig
 
-    sim = tmp_path_factory.mktemp("intr") / "sim"
-    simulate(sim, SimulateConfig(frames=24, size=160, seed=1, video=False), threads=1)
-    frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in sorted((sim / "frames").glob("*.png"))]
-    mask = cv2.imread(str(sim / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    sim, frames, mask = sim24
     cfg = SfmConfig(matcher="sift", max_gap=20)
     graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames),
                        sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap), cfg.cell_px,

@@ -58,17 +58,11 @@ def test_batched_sift_matching_equals_opencv_bfmatcher(bladder_frames):
 
 
 @pytest.fixture(scope="module")
-def sim_graph(tmp_path_factory):
-    """A 24-frame 160 px simulated clip, its keyframe pair graph matched with batched SIFT."""
-    pytest.importorskip("endomix.simulate.api")
+def sim_graph(sim24):
+    """The shared 24-frame 160 px simulated clip, its keyframe pair graph matched with batched SIFT."""
     from endomix.labels.sfm.matchers import make_matcher, match_clip
-    from endomix.simulate.api import simulate
-    from endomix.simulate.config import SimulateConfig
 
-    sim = tmp_path_factory.mktemp("speed") / "sim"
-    simulate(sim, SimulateConfig(frames=24, size=160, seed=1, video=False), threads=1)
-    frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in sorted((sim / "frames").glob("*.png"))]
-    mask = cv2.imread(str(sim / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    sim, frames, mask = sim24
     cfg = SfmConfig(matcher="sift", max_gap=20, long_gap_step=3, init_focal_factor=0.35)
     pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
     graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
