@@ -275,3 +275,23 @@ def test_size_n_is_the_long_side_as_everywhere(tmp_path):
                                  "--size", "32", "--max-gap", "1", "--points-per-pair", "20", "-q"])
     assert r.exit_code == 0, r.output
     assert ShardDataset(tmp_path / "d")[0].image_s.shape == (24, 32, 3)  # aspect kept, not 32x32
+
+
+def test_given_mask_bounds_the_labels_and_is_stored(tmp_path):
+    src = write_generic(tmp_path / "gen", n=5)
+    mask = np.zeros((H, W), np.uint8)
+    mask[:, : W // 2] = 255  # the left half only
+    cv2.imwrite(str(tmp_path / "mask.png"), mask)
+    out = tmp_path / "ds"
+    cfg = DepthLabelConfig(format="generic", max_gap=2, points_per_pair=200, mask=str(tmp_path / "mask.png"))
+    build_depth([src], out, cfg)
+    assert verify_dataset(out) == []
+    ds = ShardDataset(out)
+    p = ds[0]
+    np.testing.assert_array_equal(p.mask_s, mask > 0)
+    assert len(p.corr) and np.all(np.rint(p.corr[:, 0]) < W // 2) and np.all(np.rint(p.corr[:, 2]) < W // 2)
+    cv2.imwrite(str(tmp_path / "bad.png"), np.full((H, W * 2), 255, np.uint8))
+    r = CliRunner().invoke(app, ["build-depth", str(src), "--format", "generic", "--out", str(tmp_path / "x"),
+                                 "--mask", str(tmp_path / "bad.png")])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert f"is {W * 2}x{H} but the frames are {W}x{H}" in r.output

@@ -523,3 +523,30 @@ def test_a_second_clip_run_into_the_same_folder_is_refused(tmp_path):
         with pytest.raises(InputError, match="being written by another endomix process"):
             make_clips([path], tmp_path / "out", ClipConfig(seconds=1, fps=10))
     assert make_clips([path], tmp_path / "out", ClipConfig(seconds=1, fps=10)).clips == ["vid_c0000", "vid_c0001"]
+
+
+def test_given_mask_replaces_detection_and_a_wrong_aspect_is_one_line(tmp_path):
+    video = small_video(tmp_path / "v.avi", n=20, w=64, h=48)
+    mask = np.zeros((96, 128), np.uint8)  # twice the source size, same aspect: resized
+    cv2.circle(mask, (64, 48), 40, 255, -1)
+    cv2.imwrite(str(tmp_path / "mask.png"), mask)
+    cfg = ClipConfig(seconds=1, fps=10, size=32, mask=str(tmp_path / "mask.png"))
+    rep = make_clips([video], tmp_path / "clips", cfg)
+    clip = load_clip(tmp_path / "clips" / rep.clips[0])
+    expect = cv2.resize(cv2.resize(mask, (64, 48), interpolation=cv2.INTER_NEAREST).astype(np.float32) / 255,
+                        (32, 24), interpolation=cv2.INTER_LINEAR) >= 0.5
+    np.testing.assert_array_equal(clip.fov_mask(), expect)
+    assert clip.fov["method"] == "given" and clip.fov["shape"] == "circle" and clip.fov["mask"].endswith("mask.png")
+    # another mask file re-writes the clips (its bytes are in the settings digest)
+    cv2.imwrite(str(tmp_path / "mask.png"), np.full((48, 64), 255, np.uint8))
+    rep = make_clips([video], tmp_path / "clips", cfg)
+    assert rep.written and load_clip(tmp_path / "clips" / rep.clips[0]).fov_mask().all()
+    cv2.imwrite(str(tmp_path / "wide.png"), np.full((48, 100), 255, np.uint8))
+    res = CliRunner().invoke(app, ["clip", str(video), "--out", str(tmp_path / "o"), "--seconds", "1",
+                                   "--mask", str(tmp_path / "wide.png")])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    err = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "--mask" in err[0] and "100x48 but the frames are 64x48" in err[0], res.stderr
+    res = CliRunner().invoke(app, ["clip", str(video), "--out", str(tmp_path / "o"),
+                                   "--mask", str(tmp_path / "no.png")])
+    assert res.exit_code == 2 and "no such file" in res.output and len(res.output.strip().splitlines()) == 1

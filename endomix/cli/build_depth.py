@@ -38,6 +38,9 @@ def register(app: typer.Typer) -> None:
         intrinsics: Annotated[
             Path | None, typer.Option("--intrinsics", help="K.txt replacing the dataset's intrinsics.")
         ] = None,
+        mask: Annotated[
+            Path | None, typer.Option("--mask", help="A known FOV mask (PNG, white inside) replacing the format's.")
+        ] = None,
         depth_scale: Annotated[
             float | None, typer.Option("--depth-scale", help="Raw depth value -> depth factor.")
         ] = None,
@@ -84,6 +87,7 @@ def register(app: typer.Typer) -> None:
                     "size": parse_size(size),
                     "intrinsics": str(intrinsics) if intrinsics else None,
                     "depth_scale": depth_scale,
+                    "mask": str(mask.resolve()) if mask is not None else None,
                     "domain": domain,
                     "min_gap": min_gap,
                     "max_gap": max_gap,

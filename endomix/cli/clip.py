@@ -45,6 +45,11 @@ def register(app: typer.Typer) -> None:
         strict: Annotated[
             bool | None, typer.Option("--strict/--no-strict", help="Fail (exit 2) if any input fails.")
         ] = None,
+        mask: Annotated[
+            Path | None,
+            typer.Option(help="A known FOV mask (PNG, white inside; the source's size or aspect) instead of "
+                         "detecting one."),
+        ] = None,
         config: Annotated[
             Path | None, typer.Option(help="TOML recipe with a [clip] table; flags override it.")
         ] = None,
@@ -70,6 +75,7 @@ def register(app: typer.Typer) -> None:
                 "source_fps": source_fps,
                 "backend": backend,
                 "strict": strict,
+                "mask": str(mask.resolve()) if mask is not None else None,
             }
             cfg = load_config(ClipConfig, config, overrides, section="clip" if config is not None else None)
             command = shlex.join(

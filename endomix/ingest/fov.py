@@ -209,8 +209,13 @@ def detect_fov(frames: np.ndarray, params: FovParams | None = None) -> FovResult
         info["method"] = "fallback-all"
         info["warning"] = "no field of view found (frames all dark?): mask is the whole frame"
 
-    info["area_fraction"] = round(float(mask.mean()), 6)
-    info["circle"] = None
+    info.update(_describe(mask, p.circle_iou))
+    return FovResult(mask, info)
+
+
+def _describe(mask: np.ndarray, circle_iou: float) -> dict[str, Any]:
+    """Area fraction, shape (full, circle, rectangle, other) and the fitted circle of a non-empty mask."""
+    info: dict[str, Any] = {"area_fraction": round(float(mask.mean()), 6), "circle": None}
     ys, xs = np.nonzero(mask)
     bbox_area = (xs.max() - xs.min() + 1) * (ys.max() - ys.min() + 1)
     shape = "other"
@@ -218,12 +223,21 @@ def detect_fov(frames: np.ndarray, params: FovParams | None = None) -> FovResult
         shape = "full"
     else:
         circle = _fit_circle(mask)
-        if circle is not None and circle["iou"] >= p.circle_iou:
+        if circle is not None and circle["iou"] >= circle_iou:
             info["circle"] = circle
             shape = "circle"
         elif mask.sum() / bbox_area >= 0.97:
             shape = "rectangle"
     info["shape"] = shape
+    return info
+
+
+def given_fov(path: str, width: int, height: int) -> FovResult:
+    """A known FOV mask (``--mask``) at the source's ``width`` x ``height`` as a :class:`FovResult`,
+    described like a detected one (``method = "given"``); :func:`read_mask` validates it."""
+    mask = read_mask(path, width, height)
+    info = {"method": "given", "mask": str(path), "analysis_size": [int(width), int(height)], "warning": None}
+    info.update(_describe(mask, FovParams().circle_iou))
     return FovResult(mask, info)
 
 

@@ -56,6 +56,8 @@ class DepthLabelConfig:
         frames_per_clip: frames per chunk (a long sequence becomes several clips).
         size: output size, as ``--size`` everywhere: an int is the long side (aspect kept), a
             (width, height) pair is exact; None keeps the source size.
+        mask: optional known FOV mask (image, white inside, the source's size or its aspect ratio)
+            replacing the reader's (labels stay inside it; it is the stored ``fov_masks``).
         seed, units_per_shard, encoding, jpeg_quality, executor, workers: build settings.
     """
 
@@ -73,6 +75,7 @@ class DepthLabelConfig:
     neighbour_threshold: float = 0.1
     frames_per_clip: int = 150
     size: int | tuple[int, int] | None = None
+    mask: str | None = None
     seed: int = 0
     units_per_shard: int = 4
     encoding: Literal["png", "jpeg", "raw"] = "png"
@@ -101,6 +104,8 @@ class DepthLabelConfig:
             raise InputError(f"--size must be at least 8x8, got {self.size[0]}x{self.size[1]}")
         if self.depth_scale is not None and not self.depth_scale > 0:
             raise InputError(f"depth_scale must be > 0, got {self.depth_scale}")
+        if self.mask is not None and not Path(self.mask).is_file():
+            raise InputError(f"--mask {self.mask}: no such file; pass a PNG, white inside the view")
 
 
 # ---- geometry of one pair -------------------------------------------------------------------------
@@ -263,6 +268,7 @@ def plan_units(sources: list[str | Path], cfg: DepthLabelConfig,
             seq = _open({"format": cfg.format, "path": str(p)}, cfg)
             if seq.n_frames < 2:
                 raise InputError(f"{p}: {seq.n_frames} frame(s); a sequence needs at least 2")
+            _fov_mask(seq, cfg)  # a --mask of another aspect ratio fails here, before any labelling
         except InputError as exc:
             if failures is None:
                 raise
@@ -290,6 +296,15 @@ def plan_units(sources: list[str | Path], cfg: DepthLabelConfig,
     return units
 
 
+def _fov_mask(seq, cfg: DepthLabelConfig) -> np.ndarray:
+    """The sequence's FOV mask at its own size: ``cfg.mask`` when given (validated), else the reader's."""
+    if cfg.mask is None:
+        return seq.fov_mask
+    from endomix.ingest.fov import read_mask
+
+    return read_mask(cfg.mask, *seq.size)
+
+
 def produce_depth_clip(
     unit: dict[str, Any], rng: np.random.Generator, cfg: DepthLabelConfig
 ) -> list[ClipRecord]:
@@ -305,6 +320,7 @@ def produce_depth_clip(
     spec = f"{cfg.size[0]}x{cfg.size[1]}" if isinstance(cfg.size, tuple) else cfg.size
     w1, h1 = output_size((w0, h0), spec)
     sx, sy = w1 / w0, h1 / h0
+    fov = _fov_mask(seq, cfg)
     K = seq.K
     T = seq.cam_from_world[a:b]
     depth_cache: dict[int, np.ndarray] = {}
@@ -320,8 +336,8 @@ def produce_depth_clip(
         corr, st = label_pair(
             depth_cache[s],
             depth_cache[t],
-            seq.fov_mask,
-            seq.fov_mask,
+            fov,
+            fov,
             K,
             K,
             relative_pose(T[s], T[t]),
@@ -355,7 +371,7 @@ def produce_depth_clip(
         if cfg.size is not None:
             img = cv2.resize(img, (w1, h1), interpolation=cv2.INTER_AREA)
         frames.append(img)
-    mask = seq.fov_mask
+    mask = fov
     if cfg.size is not None:
         mask = cv2.resize(mask.astype(np.uint8), (w1, h1), interpolation=cv2.INTER_NEAREST) > 0
     K_out = scale_intrinsics(K, sx, sy) if cfg.size is not None else K
@@ -383,6 +399,7 @@ def produce_depth_clip(
                 "original_size": [w0, h0],
                 "size": [w1, h1],
                 "depth_unit": seq.depth_unit,
+                "mask": cfg.mask,
                 "method": "depth+pose reprojection, integer source centres",
                 "min_gap": cfg.min_gap,
                 "max_gap": cfg.max_gap,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from endomix.errors import InputError
@@ -28,6 +29,9 @@ class ClipConfig:
     fov_dark_threshold: float = 30.0
     fov_static_std: float = 2.0
     png_compression: int = 3
+    # A known FOV mask (image, white inside, the source's size or its aspect ratio) used instead of
+    # detecting one, for every input.
+    mask: str | None = None
 
     def validate(self) -> None:
         """Reject values that cannot make clips, with a one-line reason."""
@@ -44,6 +48,8 @@ class ClipConfig:
         if not 0 <= self.png_compression <= 9:
             raise InputError("png_compression must be 0..9")
         parse_size(self.size)
+        if self.mask is not None and not Path(self.mask).is_file():
+            raise InputError(f"--mask {self.mask}: no such file; pass a PNG, white inside the view")
 
     @property
     def frames_per_clip(self) -> int:

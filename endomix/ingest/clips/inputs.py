@@ -61,6 +61,8 @@ def _config_digest(cfg: ClipConfig) -> str:
     # Settings that do not change what is written do not invalidate clips.
     for k in ("strict", "png_compression"):
         content.pop(k, None)
+    if cfg.mask is not None:  # the mask's bytes, not only its path, decide the clips
+        content["mask_sha256"] = hashlib.sha256(Path(cfg.mask).read_bytes()).hexdigest()
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 

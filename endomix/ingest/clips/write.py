@@ -22,7 +22,7 @@ from endomix.ingest.clips.timing import _scan_input, resample_plan
 from endomix.ingest.decode import (
     FrameSource,
 )
-from endomix.ingest.fov import FovParams, FovResult, detect_fov
+from endomix.ingest.fov import FovParams, FovResult, detect_fov, given_fov
 from endomix.progress import progress
 
 log = logging.getLogger(__name__)
@@ -70,10 +70,13 @@ def _process_input(
 ) -> list[str]:
     scan = _scan_input(path, cfg)
     src = scan.source
-    fov = detect_fov(
-        scan.samples,
-        FovParams(dark_threshold=cfg.fov_dark_threshold, static_std=cfg.fov_static_std),
-    )
+    if cfg.mask is not None:
+        fov = given_fov(cfg.mask, *scan.original_size)
+    else:
+        fov = detect_fov(
+            scan.samples,
+            FovParams(dark_threshold=cfg.fov_dark_threshold, static_std=cfg.fov_static_std),
+        )
     size = output_size(scan.original_size, cfg.size)
     mask, fov_info = FovResult(fov.mask, fov.info).resized(size)
     fov_info["sample_frame_indices"] = scan.sample_indices
