@@ -24,15 +24,16 @@ from endomix.shards.verify import verify_dataset
 
 
 def make_clip(out: Path, frames: list[np.ndarray], mask: np.ndarray, clip_id: str,
-              source: str = "test") -> Path:
-    """A clip folder in the documented layout (docs/layouts.md), written by hand."""
+              source: str | None = None) -> Path:
+    """A clip folder in the documented layout (docs/layouts.md), written by hand; ``source`` (the video
+    it was cut from) defaults to one of its own, so that no two test clips share a camera by accident."""
     (out / "frames").mkdir(parents=True, exist_ok=True)
     for i, f in enumerate(frames):
         cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(out / "fov_mask.png"), mask.astype(np.uint8) * 255)
     h, w = mask.shape
     n = len(frames)
-    meta = {"schema": "endomix.clip", "schema_version": 1, "clip_id": clip_id, "source": source,
+    meta = {"schema": "endomix.clip", "schema_version": 1, "clip_id": clip_id, "source": source or f"test/{clip_id}",
             "source_kind": "images", "start_s": 0.0, "end_s": n / 30, "fps": 30.0, "n_frames": n,
             "original_size": [w, h], "size": [w, h], "timestamps_s": [i / 30 for i in range(n)],
             "source_frame_indices": list(range(n)), "fov": {"method": "test"}}

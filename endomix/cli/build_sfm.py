@@ -36,6 +36,9 @@ Device = Annotated[str | None, _Opt("--device", help="auto, cpu or cuda (dense m
 FovDeg = Annotated[str | None, _Opt("--fov-deg", help="Plausible field of view MIN:MAX in degrees across "
                                     "the FOV mask's width (60:170); a camera outside it is re-mapped.")]
 Mask = Annotated[Path | None, _Opt("--mask", help="A known FOV mask (PNG, white inside) for every clip.")]
+SharedCamera = Annotated[bool | None, _Opt("--shared-camera/--per-clip-camera", help="One camera per source "
+                                           "video: calibrated on its best clips, fixed for all (default), or "
+                                           "each clip self-calibrated on its own.")]
 Config = Annotated[Path | None, _Opt("--config", help="TOML recipe with a [build_sfm] table.")]
 
 
@@ -72,6 +75,7 @@ def register(app: typer.Typer) -> None:
         device: Device = None,
         fov_deg: FovDeg = None,
         mask: Mask = None,
+        shared_camera: SharedCamera = None,
         config: Config = None,
         keep_cache: KeepCache = False,
         cache_dir: CacheDir = None,
@@ -103,6 +107,7 @@ def register(app: typer.Typer) -> None:
                 "domain": domain, "seed": seed, "device": device,
                 "fov_deg": parse_fov_range(fov_deg) if fov_deg is not None else None,
                 "mask": str(mask.resolve()) if mask is not None else None,
+                "shared_camera": shared_camera,
             }, section=section)
             ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]
                                 ray_address=ray_address)
@@ -111,7 +116,8 @@ def register(app: typer.Typer) -> None:
                      "failed": len(s["failures"])} for s in man["shards"]]
             if json_out:
                 emit_json({"out": str(out), "seed_matcher": man.get("seed_matcher"), "totals": man["totals"],
-                           "failures": man["failures"], "intrinsics": man.get("intrinsics", {}), "shards": rows})
+                           "failures": man["failures"], "intrinsics": man.get("intrinsics", {}),
+                           "shared_cameras": man.get("shared_cameras", []), "shards": rows})
                 finish_build(man, out)
                 return
             typer.echo(table(rows))
@@ -123,6 +129,12 @@ def register(app: typer.Typer) -> None:
                        f"{t['correspondences']} correspondences; {len(man['failures'])} clip(s) failed")
             for f in man["failures"]:
                 typer.echo(f"  failed {f['unit']}: {f['reason']}")
+            for sc in man.get("shared_cameras", []):
+                if sc["camera"] is not None:
+                    typer.echo(f"shared camera of {sc['video']}: f = {sc['camera']['K'][0][0]:.2f} px, median of "
+                               f"{', '.join(sc['calibration_clips'])}; fixed for its {len(sc['clips'])} clips")
+                else:
+                    typer.echo(f"no shared camera for {sc['video']}: {sc['reason']}")
             for cid, cam in sorted(man.get("intrinsics", {}).items()):
                 if cam["reasons"]:
                     typer.echo(f"  camera of {cid}: {cam['status']}: {'; '.join(cam['reasons'])}")

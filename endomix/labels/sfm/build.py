@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 
 COLMAP_DIR = "colmap"
 CACHE_DIR = "cache"
+CAMERA_DIR = "camera"  # per-clip calibration results of the shared cameras (resumable)
 
 
 @dataclass(frozen=True)
@@ -84,23 +85,45 @@ def _cache_key(cfg: SfmConfig, clip, device: str) -> dict[str, Any]:
     if cfg.matcher not in LIGHTGLUE_MATCHERS:
         # merged dense keypoints depend on the whole pair graph (LightGlue caches per pair instead)
         fields.update(window=cfg.window, long_gaps=list(cfg.long_gaps), max_gap=cfg.max_gap, cell_px=cfg.cell_px)
+    return {"matcher": cfg.matcher, "weights": cfg.weights, "mask_erode_px": cfg.mask_erode_px,
+            "device": device, "clip": clip.clip_id, "clip_sha256": clip_sha256(clip), **fields}
+
+
+def clip_sha256(clip) -> str:
+    """SHA-256 of a clip's ``clip.json``, FOV mask and first and last frames: a changed clip changes it."""
     h = hashlib.sha256((clip.path / "clip.json").read_bytes())
     for p in (clip.path / "fov_mask.png", clip.frame_path(0), clip.frame_path(clip.n_frames - 1)):
         if p.is_file():
             h.update(p.read_bytes())
-    return {"matcher": cfg.matcher, "weights": cfg.weights, "mask_erode_px": cfg.mask_erode_px,
-            "device": device, "clip": clip.clip_id, "clip_sha256": h.hexdigest(), **fields}
+    return h.hexdigest()
 
 
-def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
-                     export_dir: str | Path | None = None,
-                     rng: np.random.Generator | None = None,
-                     cache_dir: str | Path | None = None) -> ClipResult:
-    """Run the SfM pipeline on one clip folder; raise InputError when it cannot be labelled.
+@dataclass
+class _Prepared:
+    """A clip loaded and seed-matched: what mapping and labelling start from."""
 
-    ``matcher = "auto"`` is resolved for this machine first (logged, and recorded with its reason in
-    the record's provenance). With ``cache_dir`` the seed features and matches are cached there.
-    """
+    clip: Any
+    cfg: SfmConfig
+    requested: str
+    reason: str
+    device: str
+    frames: list[np.ndarray]
+    mask: np.ndarray
+    prior: FocalPrior
+    pairs: list
+    matcher: Any
+    graph: Any
+    cache: Any
+    seconds: dict[str, float]
+
+    @property
+    def need(self) -> int:
+        """Registered frames a model needs to be kept."""
+        return max(self.cfg.min_registered, int(np.ceil(self.cfg.min_registered_ratio * len(self.frames))))
+
+
+def _prepare(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | None) -> _Prepared:
+    """Load a clip, its FOV mask and focal prior, and seed-match its SfM pairs (cached in ``cache_dir``)."""
     from endomix.ingest.clips import load_clip
 
     clip = load_clip(clip_path)
@@ -121,7 +144,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         mask = clip.fov_mask()
     if mask.shape != (h, w):
         raise InputError(f"clip {clip.clip_id}: fov_mask.png is {mask.shape[::-1]}, frames are {w}x{h}")
-    camera = parse_camera(cfg.camera, w, h)
+    parse_camera(cfg.camera, w, h)  # a bad --camera fails before the matching, not after it
     prior = focal_prior(mask, cfg.fov_deg)
     pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
     matcher = make_matcher(cfg, device)
@@ -134,9 +157,88 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     graph = match_clip(matcher, frames, [mask] * len(frames), pairs, cfg.cell_px, cfg.mask_erode_px, cache)
     t2 = time.perf_counter()
     log.info("%s: %d pairs, %d matches", clip.clip_id, len(pairs), graph.num_matches)
-    model = reconstruct(graph, np.arange(len(frames)), w, h, camera, cfg, seed, export_dir, frames)
-    need = max(cfg.min_registered, int(np.ceil(cfg.min_registered_ratio * len(frames))))
-    model, intrinsics = trust_intrinsics(model, graph, camera, prior, cfg, seed, need, export_dir, frames)
+    return _Prepared(clip, cfg, requested, reason, device, frames, mask, prior, pairs, matcher, graph, cache,
+                     {"load": t1 - t0, "matching": t2 - t1})
+
+
+def _map(p: _Prepared, seed: int, export_dir: str | Path | None,
+         shared: dict[str, Any] | None) -> tuple[SparseModel, dict[str, Any]]:
+    """Map a prepared clip: with the video's shared camera held fixed when there is one (falling back
+    to the clip's own self-calibration if that does not register enough frames), else with
+    ``cfg.camera`` and :func:`trust_intrinsics`. ``intrinsics["camera_source"]`` says which."""
+    h, w = p.frames[0].shape[:2]
+    ids = np.arange(len(p.frames))
+    fallback = None
+    if shared is not None:
+        from endomix.labels.sfm.shared_camera import camera_from_dict
+
+        spec = camera_from_dict(shared)
+        try:
+            model = reconstruct(p.graph, ids, w, h, spec, p.cfg, seed, export_dir, p.frames)
+            if len(model.frame_ids) < p.need:
+                raise InputError(f"registered {len(model.frame_ids)} of {len(p.frames)} frames (need {p.need})")
+            info = {"prior": p.prior.to_dict(), "policy": p.cfg.intrinsics_policy, "reasons": [],
+                    "suspect": False, "focal": float(model.K[0, 0]), "status": "shared",
+                    "camera_source": "shared", "video": shared["video"],
+                    "calibration_clips": list(shared["calibration_clips"])}
+            return model, info
+        except InputError as exc:
+            fallback = (f"the shared camera of its video did not map it ({exc}); self-calibrated on its own")
+            log.warning("%s: %s", p.clip.clip_id, fallback)
+            if export_dir is not None:
+                shutil.rmtree(export_dir, ignore_errors=True)
+    camera = parse_camera(p.cfg.camera, w, h)
+    model = reconstruct(p.graph, ids, w, h, camera, p.cfg, seed, export_dir, p.frames)
+    model, info = trust_intrinsics(model, p.graph, camera, p.prior, p.cfg, seed, p.need, export_dir, p.frames)
+    info["camera_source"] = "given" if camera.fixed else "per_clip"
+    if fallback is not None:
+        info.update(camera_source="per_clip_fallback", video=shared["video"], reasons=[fallback, *info["reasons"]])
+    return model, info
+
+
+def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
+                   cache_dir: str | Path | None = None) -> dict[str, Any]:
+    """Self-calibrate one clip for its video's shared camera: match, map with ``cfg.camera``, check the
+    intrinsics (:func:`trust_intrinsics`); no labels, no export. Returns what ranking needs (JSON):
+    clip, status (an intrinsics status, or ``failed`` with ``reason``), registered share, mean
+    reprojection error, 3D points, camera model, K, dist, focal and the prior."""
+    from endomix.ingest.clips import load_clip
+
+    cid = load_clip(clip_path).clip_id
+    out: dict[str, Any] = {"clip": cid, "registered_ratio": 0.0, "mean_reprojection_error": float("inf"),
+                           "points3D": 0}
+    try:
+        p = _prepare(clip_path, cfg, cache_dir)
+        model, info = _map(p, seed, None, None)
+        if len(model.frame_ids) < p.need:
+            raise InputError(f"registered {len(model.frame_ids)} of {len(p.frames)} frames (need {p.need})")
+    except InputError as exc:
+        return {**out, "status": "failed", "reason": str(exc), "mean_reprojection_error": None}
+    return {**out, "status": info["status"], "reasons": info["reasons"],
+            "registered_frames": int(len(model.frame_ids)), "frames_total": len(p.frames),
+            "registered_ratio": len(model.frame_ids) / len(p.frames),
+            "mean_reprojection_error": float(model.mean_reprojection_error), "points3D": int(len(model.points3D)),
+            "model": model.camera_model, "K": model.K.tolist(), "dist": model.dist.tolist(),
+            "focal": float(model.K[0, 0]), "prior": p.prior.to_dict()}
+
+
+def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
+                     export_dir: str | Path | None = None,
+                     rng: np.random.Generator | None = None,
+                     cache_dir: str | Path | None = None,
+                     shared: dict[str, Any] | None = None) -> ClipResult:
+    """Run the SfM pipeline on one clip folder; raise InputError when it cannot be labelled.
+
+    ``matcher = "auto"`` is resolved for this machine first (logged, and recorded with its reason in
+    the record's provenance). With ``cache_dir`` the seed features and matches are cached there.
+    ``shared`` is the video's shared camera (``model``, ``K``, ``dist``, ``video``,
+    ``calibration_clips``; docs/sfm.md "Shared camera"), mapped with its intrinsics held fixed.
+    """
+    p = _prepare(clip_path, cfg, cache_dir)
+    clip, cfg, frames, mask, graph, pairs, cache = p.clip, p.cfg, p.frames, p.mask, p.graph, p.pairs, p.cache
+    t2 = time.perf_counter()
+    model, intrinsics = _map(p, seed, export_dir, shared)
+    need = p.need
     t3 = time.perf_counter()
     n_reg = len(model.frame_ids)
     if n_reg < need:
@@ -148,7 +250,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         raise InputError(f"SfM registered {n_reg} frames but no pair kept >= {cfg.min_corr_per_pair} "
                          "correspondences after the visibility, occlusion and RANSAC checks")
     # Timings and cache hits are logged, never stored: the shard's bytes depend on the inputs only.
-    seconds = {"load": t1 - t0, "matching": t2 - t1, "mapping": t3 - t2, "labelling": t4 - t3}
+    seconds = {**p.seconds, "mapping": t3 - t2, "labelling": t4 - t3}
     log.info("%s: %s; cache hits %s", clip.clip_id, ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items()),
              cache.hits if cache is not None else "-")
     quality = {
@@ -165,6 +267,14 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "intrinsics": intrinsics,
         **labels.stats,
     }
+    camera = {"spec": cfg.camera, "model": model.camera_model,
+              "colmap_params": model.camera_params.tolist(), "dist": model.dist.tolist(),
+              "fixed": intrinsics["status"] in ("given", "fixed_at_prior", "shared"),
+              "model_used": model.camera_model,
+              "status": intrinsics["status"], "source": intrinsics["camera_source"], "mask": cfg.mask}
+    if intrinsics["camera_source"] in ("shared", "per_clip_fallback"):
+        camera.update(video=shared["video"], calibration_clips=list(shared["calibration_clips"]),
+                      shared_K=shared["K"], shared_dist=shared["dist"])
     provenance = {
         "clip": {k: clip.meta.get(k) for k in ("clip_id", "source", "source_kind", "start_s", "end_s", "fps",
                                                "n_frames", "original_size", "size", "fov")},
@@ -173,15 +283,11 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
                                  if clip.meta.get("source_frame_numbers") else None),
         "frame_ids": "clip frame indices of the registered frames",
         "matcher": cfg.matcher,
-        "matcher_requested": requested,
-        "matcher_choice": reason,
-        "matcher_device": device,
-        "matcher_config": getattr(matcher, "config", None),
-        "camera": {"spec": cfg.camera, "model": model.camera_model,
-                   "colmap_params": model.camera_params.tolist(), "dist": model.dist.tolist(),
-                   "fixed": camera.fixed or intrinsics["status"] == "fixed_at_prior",
-                   "model_used": model.camera_model,
-                   "status": intrinsics["status"], "mask": cfg.mask},
+        "matcher_requested": p.requested,
+        "matcher_choice": p.reason,
+        "matcher_device": p.device,
+        "matcher_config": getattr(p.matcher, "config", None),
+        "camera": camera,
         "options": to_dict(cfg),
         "seed": int(seed),
     }
@@ -276,7 +382,7 @@ def produce_sfm(unit: dict[str, Any], rng: np.random.Generator, config: Producer
         shutil.rmtree(export, ignore_errors=True)
     cache = Path(config.cache_dir) / unit["id"] if config.cache_dir is not None else None
     try:
-        res = reconstruct_clip(unit["path"], config.sfm, seed, export, rng, cache)
+        res = reconstruct_clip(unit["path"], config.sfm, seed, export, rng, cache, unit.get("camera"))
     except BaseException:
         if export is not None:
             shutil.rmtree(export, ignore_errors=True)
@@ -303,10 +409,11 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     from endomix.ingest.clips import find_clips, load_clip
     from endomix.shards.builder import BuildSpec, build_dataset
 
-    paths = find_clips(clips_from_raw(clips, Path(out)))
-    units = []
+    paths = find_clips(clips_from_raw(clips, Path(out), cfg.mask))
+    units, loaded = [], []
     for p in paths:
         c = load_clip(p)
+        loaded.append(c)
         units.append({"id": c.clip_id, "path": str(Path(p).resolve())})
     ids = [u["id"] for u in units]
     if len(set(ids)) != len(ids):
@@ -334,7 +441,10 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     cache_root = Path(cache_dir) if cache_dir is not None else out / CACHE_DIR
     producer = ProducerConfig(cfg, colmap_dir, str(cache_root.resolve()) if use_cache else None)
     seed_info = {"requested": requested, "chosen": cfg.matcher, "reason": reason, "device": device}
-    man = build_dataset(out, units, produce_sfm, producer, spec, ex, extra_manifest={"seed_matcher": seed_info})
+    _refuse_other_build(out, spec)
+    shared = share_cameras(loaded, units, cfg, out / CAMERA_DIR, producer.cache_dir, ex)
+    man = build_dataset(out, units, produce_sfm, producer, spec, ex,
+                        extra_manifest={"seed_matcher": seed_info, "shared_cameras": shared})
     man = record_intrinsics(out, man)
     if use_cache and not keep_cache:
         from endomix.labels.sfm.cache import remove
@@ -346,8 +456,110 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     return man
 
 
-def clips_from_raw(inputs: list[str | Path], out: Path) -> list[str | Path]:
-    """Inputs as clip folders or clips roots: a video or an image folder is clipped first.
+def _unit_seed(seed: int, index: int) -> int:
+    """The mapping seed ``produce_sfm`` draws for unit ``index`` (the first draw of its generator)."""
+    from endomix.shards.builder import unit_rng
+
+    return int(unit_rng(seed, index).integers(0, 2**31 - 1))
+
+
+def calibrate_unit(unit: dict[str, Any], index: int, cfg: SfmConfig, cache_dir: str | None,
+                   store_dir: str) -> dict[str, Any]:
+    """:func:`calibrate_clip` of one work unit with the seed its build would map it with, stored in
+    ``store_dir/<clip_id>.json`` and reused while the options, the clip and the seed are the same.
+    Top-level so that it pickles into workers and Ray tasks."""
+    from endomix.ingest.clips import load_clip
+    from endomix.labels.sfm.shared_camera import calibration_key, load_result, save_result
+
+    seed = _unit_seed(cfg.seed, index)
+    key = calibration_key(to_dict(cfg), clip_sha256(load_clip(unit["path"])), seed)
+    path = Path(store_dir) / f"{unit['id']}.json"
+    result = load_result(path, key)
+    if result is None:
+        cache = Path(cache_dir) / unit["id"] if cache_dir is not None else None
+        result = calibrate_clip(unit["path"], cfg, seed, cache)
+        save_result(path, key, result)
+    else:
+        log.info("%s: calibration reused from %s", unit["id"], path)
+    return result
+
+
+def share_cameras(clips: list[Any], units: list[dict[str, Any]], cfg: SfmConfig, store_dir: Path,
+                  cache_dir: str | None, executor: ExecutorConfig) -> list[dict[str, Any]]:
+    """One camera per source video (docs/sfm.md, "Shared camera"); returns the manifest's record.
+
+    With ``shared_camera`` and a camera model to estimate (not known intrinsics), the clips are
+    grouped by video; in each group of two or more, up to ``shared_camera_candidates`` clips are
+    self-calibrated, ranked (registered share, mean reprojection error, 3D points) and the median
+    intrinsics of the best ``shared_camera_clips`` trusted ones are set as ``unit["camera"]`` of every
+    clip of the group, which the producer then maps with those intrinsics fixed. The units, camera
+    included, are the build's key: a resumed build whose shared camera came out different is
+    refused, never mixed.
+    """
+    from endomix.executors import run_jobs
+    from endomix.labels.sfm.config import CAMERA_MODELS
+    from endomix.labels.sfm.shared_camera import (
+        camera_to_dict,
+        candidates,
+        combine,
+        eligible,
+        group_by_video,
+        rank_key,
+    )
+
+    if not cfg.shared_camera or cfg.camera not in CAMERA_MODELS:
+        return []
+    groups = [g for g in group_by_video(clips) if len(g.clip_ids) >= 2]
+    if not groups:
+        return []
+    index = {u["id"]: i for i, u in enumerate(units)}
+    todo = [(g, candidates(g.clip_ids, cfg.shared_camera_candidates)) for g in groups]
+    jobs = [(units[index[c]], index[c], cfg, cache_dir, str(store_dir)) for _, cands in todo for c in cands]
+    log.info("shared camera: self-calibrating %d clip(s) of %d video(s)", len(jobs), len(groups))
+    results = {r["clip"]: r for r in run_jobs(calibrate_unit, jobs, executor, desc="build-sfm calibration")}
+    records = []
+    for g, cands in todo:
+        ranked = sorted((results[c] for c in cands if eligible(results[c], cfg.camera)), key=rank_key)
+        best = ranked[:cfg.shared_camera_clips]
+        rec: dict[str, Any] = {**g.to_dict(), "candidates": [results[c] for c in cands],
+                               "ranking": [r["clip"] for r in ranked],
+                               "calibration_clips": [r["clip"] for r in best], "camera": None, "reason": None}
+        if not best:
+            rec["reason"] = ("no candidate clip self-calibrated within the prior; each clip of this video "
+                             "keeps its own camera")
+            log.warning("shared camera of %s: %s", g.video, rec["reason"])
+            records.append(rec)
+            continue
+        spec = combine(best, cfg.camera)
+        rec["camera"] = camera_to_dict(spec)
+        log.info("shared camera of %s: f = %.2f px, median of %s", g.video, spec.K[0, 0],
+                 ", ".join(rec["calibration_clips"]))
+        for c in g.clip_ids:
+            units[index[c]]["camera"] = {**rec["camera"], "video": g.video,
+                                         "calibration_clips": rec["calibration_clips"]}
+        records.append(rec)
+    return records
+
+
+def _refuse_other_build(out: Path, spec: Any) -> None:
+    """Refuse an output folder built with other settings before calibrating (build_dataset would,
+    but only after the calibration's mapping)."""
+    import json
+
+    from endomix.shards.builder import BUILD_KEY_NAME
+
+    try:
+        old = json.loads((out / BUILD_KEY_NAME).read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(old, dict) and old.get("config") != json.loads(json.dumps(spec.config, default=str)):
+        raise InputError(f"{out} holds a build with different inputs or settings; use a new --out "
+                         "folder or delete this one")
+
+
+def clips_from_raw(inputs: list[str | Path], out: Path, mask: str | None = None) -> list[str | Path]:
+    """Inputs as clip folders or clips roots: a video or an image folder is clipped first (with the
+    known FOV ``mask`` as its clips' ``fov_mask.png`` when one is given).
 
     A video is cut into clips of the default length (``endomix clip``'s defaults, the tail kept); an
     image folder becomes one clip of all its frames (one sequence; docs/clips.md "Image folders").
@@ -364,9 +576,9 @@ def clips_from_raw(inputs: list[str | Path], out: Path) -> list[str | Path]:
             out_list.append(p)
             continue
         if p.is_file() and p.suffix.lower() in VIDEO_EXTS:
-            cfg = ClipConfig(keep_tail=True)
+            cfg = ClipConfig(keep_tail=True, mask=mask)
         elif p.is_dir() and (n := len(frame_files(p).frames)):
-            cfg = ClipConfig(seconds=n / ClipConfig.fps, keep_tail=True)
+            cfg = ClipConfig(seconds=n / ClipConfig.fps, keep_tail=True, mask=mask)
         else:
             out_list.append(p)  # find_clips says what is wrong with it
             continue
@@ -382,8 +594,10 @@ def clips_from_raw(inputs: list[str | Path], out: Path) -> list[str | Path]:
 def record_intrinsics(out: Path, man: dict[str, Any]) -> dict[str, Any]:
     """Add each clip's camera and its trust (``quality["intrinsics"]``) to the manifest.
 
-    ``manifest["intrinsics"][clip_id]`` holds status, suspect, focal (px) and reasons;
-    ``manifest["suspect_clips"]`` lists the clips whose camera is not trusted.
+    ``manifest["intrinsics"][clip_id]`` holds status, suspect, focal (px), reasons and where the camera
+    came from (``camera_source``: ``shared``, with ``video`` and ``calibration_clips``; ``per_clip``;
+    ``per_clip_fallback``; ``given``); ``manifest["suspect_clips"]`` lists the clips whose camera is
+    not trusted.
     """
     import json
 
@@ -399,7 +613,10 @@ def record_intrinsics(out: Path, man: dict[str, Any]) -> dict[str, Any]:
                 if intr is None:
                     continue
                 cams[cid] = {"status": intr["status"], "suspect": bool(intr["suspect"]),
-                             "focal": float(g["K"][0][0, 0]) if "K" in g else None, "reasons": intr["reasons"]}
+                             "focal": float(g["K"][0][0, 0]) if "K" in g else None, "reasons": intr["reasons"],
+                             # older shards predate the shared camera: each clip had its own
+                             "camera_source": intr.get("camera_source", "per_clip"),
+                             "video": intr.get("video"), "calibration_clips": intr.get("calibration_clips")}
     man = {**man, "intrinsics": cams, "suspect_clips": sorted(c for c, v in cams.items() if v["suspect"])}
     tmp = out / (MANIFEST_NAME + ".tmp")
     tmp.write_text(json.dumps(man, indent=2, sort_keys=True))

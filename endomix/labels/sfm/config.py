@@ -127,6 +127,12 @@ class SfmConfig:
     max_distortion: float = 0.5           # the FOV rim moved by this share of its radius ...
     max_pincushion: float = 0.1           # ... or outwards by this share (endoscopes are barrel)
     mask: str | None = None               # a known FOV mask (image) used for every clip
+    # one camera per source video (docs/sfm.md, "Shared camera"): self-calibrate up to
+    # shared_camera_candidates clips of each video (0 = all), take the median intrinsics of the best
+    # shared_camera_clips and map every clip of the video with them held fixed
+    shared_camera: bool = True
+    shared_camera_clips: int = 3
+    shared_camera_candidates: int = 8
 
     def validate(self) -> None:
         """Reject values that cannot work, with what to do."""
@@ -180,6 +186,9 @@ class SfmConfig:
             raise InputError(f"intrinsics_policy must be remap or flag, got {self.intrinsics_policy!r}")
         if min(self.max_aspect_dev, self.max_principal_offset, self.max_distortion, self.max_pincushion) <= 0:
             raise InputError("max_aspect_dev, max_principal_offset, max_distortion, max_pincushion must be > 0")
+        if self.shared_camera_clips < 1 or self.shared_camera_candidates < 0:
+            raise InputError(f"shared_camera_clips must be >= 1 and shared_camera_candidates >= 0 (0 = all), got "
+                             f"{self.shared_camera_clips}, {self.shared_camera_candidates}")
         if self.camera not in CAMERA_MODELS and not self.camera.endswith((".txt", ".npy", ".json")):
             raise InputError(f"--camera must be one of {', '.join(CAMERA_MODELS)}, a K.txt file of fixed "
                              f"intrinsics or a camera.json (K and distortion), got {self.camera!r}")
