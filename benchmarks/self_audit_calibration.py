@@ -3,11 +3,14 @@
 For every ``ROOT/<name>/sim`` (an ``endomix simulate`` output) with datasets ``ROOT/<name>/sfm_<mode>``
 (``build-sfm`` outputs of its clip), every label is scored against the exact ground truth and set
 next to what the self-audit sees without it: per pair and per clip, the observed-keypoint residual
-p95 and the share of labels observed in both frames. Writes ``calibration.json`` and the plot.
+p95 and the share of labels observed in both frames. Writes ``calibration.json`` and the plot, and
+prints the residual p95 limit per image size (``AuditConfig.residual_p95_limits``): 1.1 x the largest
+clip p95 of the default labelling at that size or any smaller one (residuals do not shrink with size).
 
     endomix simulate --out cal/colon31/sim --frames 40 --size 192 --scene colon --seed 31 --video
     endomix clip cal/colon31/sim/video.mp4 --out cal/colon31/clips --seconds 40 --keep-tail
     endomix build-sfm cal/colon31/clips --out cal/colon31/sfm_default --matcher sift --max-gap 20
+    (the 256 and 384 px sets: --frames 60 --size 256 and --frames 40 --size 384, clip --size N)
     python benchmarks/self_audit_calibration.py cal --plot docs/img/self_audit_calibration.png
 """
 
@@ -52,8 +55,23 @@ def collect(root: Path) -> dict:
                 clips.append({"clip": f"{sim.parent.name}/{ds.name}", "residual_median": float(np.median(r)),
                               "residual_p95": float(np.percentile(r, 95)), "observed_both": float(np.mean(o == 3)),
                               "within_3px_scored": float(np.mean(e[ok] <= 3)),
-                              "focal": float(clip.K[0, 0, 0]), "focal_gt": float(gt.seq.K[0, 0] * sx)})
-    return {"pairs": pairs, "clips": clips}
+                              "focal": float(clip.K[0, 0, 0]), "focal_gt": float(gt.seq.K[0, 0] * sx),
+                              "size": [clip.width, clip.height], "frames": int(len(clip.frame_ids))})
+    return {"pairs": pairs, "clips": clips, "limits": limits(clips)}
+
+
+def limits(clips: list[dict]) -> list[list[float]]:
+    """(image diagonal, limit) per calibrated size: 1.1 x the running maximum of the default clips' p95."""
+    by_size: dict[float, float] = {}
+    for c in clips:
+        if "default" in c["clip"]:
+            d = float(np.hypot(*c["size"]))
+            by_size[d] = max(by_size.get(d, 0.0), c["residual_p95"])
+    out, run = [], 0.0
+    for d in sorted(by_size):
+        run = max(run, by_size[d])
+        out.append([d, round(1.1 * run, 2)])
+    return out
 
 
 def plot(d: dict, path: Path) -> None:
@@ -73,16 +91,25 @@ def plot(d: dict, path: Path) -> None:
     for lab, m, c in kinds:
         ax[0].scatter(r[m], w[m], s=4, alpha=0.35, c=c, label=lab)
         ax[1].scatter(ob[m], w[m], s=4, alpha=0.35, c=c, label=lab)
+    sizes = sorted({c["size"][0] for c in d["clips"]})
+    markers = dict(zip(sizes, "*PD^v", strict=False))
     for cl in d["clips"]:
-        ax[0].scatter(cl["residual_p95"], 100 * cl["within_3px_scored"], marker="*", s=160,
+        ax[0].scatter(cl["residual_p95"], 100 * cl["within_3px_scored"], marker=markers[cl["size"][0]], s=110,
                       c="#7a0000" if "loose" in cl["clip"] else "k")
+    by_limit: dict[float, list[int]] = {}
+    for (_diag, lim), n in zip(d["limits"], sizes, strict=False):
+        by_limit.setdefault(lim, []).append(n)
+    for lim, ns in by_limit.items():
+        ax[0].axvline(lim, color="0.4", ls="--", lw=0.8)
+        ax[0].text(lim, 62, f" limit at {', '.join(map(str, ns))} px: {lim:g}", fontsize=7, color="0.3",
+                   rotation=90, va="bottom")
     for a in ax:
         a.axhline(99, color="grey", ls=":", lw=0.8)
         a.set_ylim(50, 100.5)
         a.set_ylabel("labels within 3 px of ground truth (%)")
         a.legend(loc="lower right", fontsize=8)
     ax[0].set_xlabel("self-audit: observed-keypoint residual p95 of the pair (px)")
-    ax[0].set_title("per pair (dots) and per clip (stars)")
+    ax[0].set_title("per pair (dots); per clip: " + ", ".join(f"{m} {n} px" for n, m in markers.items()))
     ax[1].set_xlabel("self-audit: labels observed in both frames (%)")
     ax[1].set_title("per pair")
     fig.tight_layout()
@@ -93,11 +120,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path)
     ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--replot", action="store_true", help="plot ROOT/calibration.json of an earlier run")
     a = ap.parse_args()
-    d = collect(a.root)
-    (a.root / "calibration.json").write_text(json.dumps(d, indent=1))
+    if a.replot:
+        d = json.loads((a.root / "calibration.json").read_text())
+    else:
+        d = collect(a.root)
+        (a.root / "calibration.json").write_text(json.dumps(d, indent=1))
     for c in d["clips"]:
         print(json.dumps(c))
+    print("residual p95 limits (image diagonal px, limit px):", d["limits"])
     if a.plot:
         plot(d, a.plot)
 

@@ -176,3 +176,40 @@ def test_self_audit_reads_residuals_camera_and_flags(tmp_path):
     rec.provenance = {"clip": {"n_frames": 4}}
     build_dataset(out2, [{"id": "c0"}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
     assert audit_dataset(out2, None, AuditConfig(residual_p95_limit=5.0)).summary["clips"][0]["flags"] == []
+
+
+def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
+    from endomix.report.audit import AuditConfig, audit_dataset
+
+    cfg = AuditConfig()
+    assert cfg.residual_limit(192, 192) == pytest.approx(1.29) and cfg.residual_limit(96, 96) == pytest.approx(1.29)
+    assert cfg.residual_limit(256, 256) == pytest.approx(1.53) and cfg.residual_limit(384, 384) == pytest.approx(1.53)
+    assert cfg.residual_limit(1024, 768) == pytest.approx(1.53)  # constant beyond the calibrated sizes
+    assert 1.29 < cfg.residual_limit(224, 224) < 1.53
+    assert AuditConfig(residual_p95_limit=0.7).residual_limit(256, 256) == 0.7  # a fixed limit replaces the table
+
+    def clip(size: int, p95: float, name: str):
+        rng = np.random.default_rng(5)
+        n = 400
+        # residuals whose 95th percentile is p95: a demo clip at 256 px has 1.36-1.39 px (README)
+        r = (np.linspace(0, 1, 2 * n) ** 2 * p95 / 0.95 ** 2).astype(np.float32)
+        q = {"track_length": np.full(n, 5, np.int32), "tri_angle_deg": np.full(n, 3, np.float32),
+             "point_error_px": np.full(n, 0.3, np.float32), "observed": np.full(n, 3, np.uint8),
+             "residual_s_px": r[:n], "residual_t_px": r[n:]}
+        frames = [rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for _ in range(2)]
+        rec = ClipRecord(clip_id=name, domain="sim", label_type="sfm", frames=frames,
+                         fov_masks=[np.ones((size, size), bool)] * 2, pairs=np.array([[0, 1]], np.int32),
+                         correspondences=[rng.uniform(2, size - 3, (n, 4)).astype(np.float32)],
+                         frame_ids=np.arange(2), corr_quality=[q], provenance={"clip": {"n_frames": 2}},
+                         quality={"intrinsics": {"status": "self_calibrated", "suspect": False}, "frames_total": 2})
+        out = tmp_path / name
+        build_dataset(out, [{"id": name}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
+        return audit_dataset(out, None, AuditConfig()).summary["clips"][0]
+
+    demo = clip(256, 1.39, "demo256")
+    assert abs(demo["residual_p95"] - 1.39) < 0.01 and demo["residual_p95_limit"] == pytest.approx(1.53)
+    assert demo["flags"] == []
+    bad = clip(256, 2.5, "bad256")  # a clip that fits its keypoints far worse than any simulated one
+    assert bad["flags"] == ["residual p95 2.50 px above 1.53 px (the limit at 256x256)"]
+    small = clip(192, 1.39, "demo192")  # the same residuals at 192 px are above everything measured there
+    assert small["flags"] and small["flags"][0].startswith("residual p95 1.39 px above 1.29 px")

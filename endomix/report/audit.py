@@ -41,6 +41,11 @@ log = logging.getLogger(__name__)
 THRESHOLDS_PX = (1.0, 3.0, 5.0)
 
 
+# (image diagonal px, residual p95 limit px), from benchmarks/self_audit_calibration.py (docs/audit.md,
+# "Calibration"): 1.1 x the largest clip p95 of the default labelling at that size or a smaller one
+RESIDUAL_P95_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 1.29), (256, 1.53), (384, 1.53)))
+
+
 @dataclass(frozen=True)
 class AuditConfig:
     """Settings of an audit.
@@ -59,16 +64,30 @@ class AuditConfig:
     rel_threshold: float = 0.02
     neighbour_threshold: float = 0.1
     seed: int = 0
-    # self-audit flags (docs/audit.md, "Self-audit"): calibrated on the simulator
-    residual_p95_limit: float = 1.2
+    # self-audit flags (docs/audit.md, "Self-audit"): calibrated on the simulator.
+    # residual p95 limit by image size: (image diagonal px, limit px) points, linear in between and
+    # constant beyond; each limit is 1.1 x the largest p95 of a default-labelled simulated clip at
+    # that size or a smaller one (192, 256 and 384 px squares). residual_p95_limit, when set,
+    # replaces the table.
+    residual_p95_limits: tuple[tuple[float, float], ...] = RESIDUAL_P95_LIMITS
+    residual_p95_limit: float | None = None
     min_observed_both: float = 0.15
     min_registered_ratio: float = 0.9
+
+    def residual_limit(self, width: int, height: int) -> float:
+        """The residual p95 limit (px) for a clip of ``width`` x ``height``."""
+        if self.residual_p95_limit is not None:
+            return float(self.residual_p95_limit)
+        d, lim = zip(*sorted(self.residual_p95_limits), strict=True)
+        return float(np.interp(np.hypot(width, height), d, lim))
 
     def validate(self) -> None:
         if self.max_pairs is not None and self.max_pairs < 1:
             raise InputError(f"--max-pairs must be >= 1, got {self.max_pairs}")
         if self.radius <= 0:
             raise InputError(f"coverage radius must be > 0, got {self.radius}")
+        if not self.residual_p95_limits or any(len(x) != 2 or min(x) <= 0 for x in self.residual_p95_limits):
+            raise InputError("residual_p95_limits must be (image diagonal px, limit px) pairs of positive numbers")
 
 
 @dataclass
@@ -436,6 +455,7 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
     if prior:
         out["focal_prior"] = [prior.get("f_min"), prior.get("f_max")]
     out["camera_status"] = intr.get("status")
+    out["camera_source"] = intr.get("camera_source")
     if intr.get("suspect"):
         flags.append("camera suspect: " + "; ".join(intr.get("reasons", [])))
     elif intr.get("status") in ("remapped_pinhole", "fixed_at_prior"):
@@ -457,8 +477,11 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
     out["residual_p95"] = float(np.percentile(r, 95)) if len(r) else None
     out["observed_both"] = float(np.mean(obs == 3)) if len(obs) else None
     out["tri_angle_median"] = float(np.median(q["tri_angle_deg"][rows])) if len(rows) else None
-    if out["residual_p95"] is not None and out["residual_p95"] > cfg.residual_p95_limit:
-        flags.append(f"residual p95 {out['residual_p95']:.2f} px above {cfg.residual_p95_limit:g} px")
+    limit = cfg.residual_limit(clip.width, clip.height)
+    out["residual_p95_limit"] = limit
+    if out["residual_p95"] is not None and out["residual_p95"] > limit:
+        flags.append(f"residual p95 {out['residual_p95']:.2f} px above {limit:.2f} px (the limit at "
+                     f"{clip.width}x{clip.height})")
     if out["observed_both"] is not None and out["observed_both"] < cfg.min_observed_both:
         flags.append(f"only {out['observed_both']:.0%} of labels observed in both frames "
                      f"(below {cfg.min_observed_both:.0%})")
@@ -601,6 +624,7 @@ def audit_dataset(
             "neighbour_threshold": cfg.neighbour_threshold,
             "seed": cfg.seed,
             "residual_p95_limit": cfg.residual_p95_limit,
+            "residual_p95_limits": [list(x) for x in cfg.residual_p95_limits],
         },
         "clips": rows,
         "overall": overall,
