@@ -102,6 +102,14 @@ def test_clips_of_one_video_end_with_one_camera(shared_build, three_clips):
     for cam in man["intrinsics"].values():
         assert cam["camera_source"] == "shared" and cam["video"] == "sim.mp4"
         assert cam["focal"] == pytest.approx(K[0, 0])
+    # the exported COLMAP camera carries COLMAP's +0.5 pixel-centre shift exactly once
+    import pycolmap
+
+    for cid in sc["clips"]:
+        (cam,) = pycolmap.Reconstruction(str(out / "colmap" / cid)).cameras.values()
+        assert cam.principal_point_x == pytest.approx(K[0, 2] + 0.5, abs=1e-9)
+        assert cam.principal_point_y == pytest.approx(K[1, 2] + 0.5, abs=1e-9)
+        assert cam.focal_length_x == pytest.approx(K[0, 0], abs=1e-9)
     on_disk = json.loads((out / "manifest.json").read_text())
     assert on_disk["shared_cameras"][0]["camera"] == sc["camera"]
     assert sorted(p.name for p in (out / "camera").glob("*.json")) == [f"sim_c000{j}.json" for j in range(3)]
