@@ -139,3 +139,22 @@ def test_resumed_build_reuses_the_calibration_and_refuses_another_camera(shared_
         p.write_text(json.dumps(d))
     with pytest.raises(InputError, match="different inputs or settings"):
         build_sfm(clips, copy, cfg, keep_cache=True)
+
+
+def test_cli_per_clip_camera_keeps_a_camera_per_clip(bladder_frames, tmp_path):
+    from test_build_sfm import _bladder, make_clip
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+
+    frames, mask = _bladder(bladder_frames, 192)
+    clips = [make_clip(tmp_path / "clips" / f"bladder_c000{j}", frames[5 * j:5 * j + 6], mask, f"bladder_c000{j}",
+                       source="bladder") for j in range(2)]
+    r = CliRunner().invoke(app, ["build-sfm", *map(str, clips), "--out", str(tmp_path / "d"), "--matcher", "sift",
+                                 "--max-gap", "5", "--per-clip-camera", "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["shared_cameras"] == []
+    man = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    assert man["config"]["shared_camera"] is False and man["shared_cameras"] == []
+    assert {c["camera_source"] for c in man["intrinsics"].values()} == {"per_clip"}
+    assert not (tmp_path / "d" / "camera").exists()  # nothing calibrated for sharing
