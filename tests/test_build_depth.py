@@ -295,3 +295,26 @@ def test_given_mask_bounds_the_labels_and_is_stored(tmp_path):
                                  "--mask", str(tmp_path / "bad.png")])
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
     assert f"is {W * 2}x{H} but the frames are {W}x{H}" in r.output
+
+
+def test_principal_point_convention_against_image_content(sim24, shared_data):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from check_principal_point import zncc_agreement as _zncc_agreement
+
+    # The check itself: on the simulator (principal point (W - 1) / 2 = 79.5, integer pixel centres,
+    # exact depth and poses) the images agree best at the true centre and worse 0.5 px off.
+    sim = get_reader("generic")(sim24[0])
+    assert sim.K[0, 2] == 79.5
+    pairs = [(s, s + g) for s in (0, 6, 12) for g in (3, 6, 9) if s + g < sim.n_frames]
+    at = {c: _zncc_agreement(sim, (c, c), pairs) for c in (79.0, 79.5, 80.0)}
+    assert at[79.5] > max(at[79.0], at[80.0]), at
+    # SimCol3D's cam.txt gives cx = cy = 237.5 for its 475 px frames. Read in our integer-centre
+    # convention that is half a pixel past the centre (237.0), which a renderer's symmetric frustum
+    # would put there; the images say otherwise: they agree better at 237.5 than at 237.0 (the full
+    # sweep peaks near 238.2, docs/depth.md), so the reader keeps cam.txt's values unchanged.
+    seq = get_reader("simcol3d")(shared_data / "simcol3d-colon")
+    assert seq.K[0, 2] == seq.K[1, 2] == 237.5
+    pairs = [(s, s + g) for s in range(0, 5) for g in (3, 5) if s + g < seq.n_frames]
+    assert _zncc_agreement(seq, (237.5, 237.5), pairs) > _zncc_agreement(seq, (237.0, 237.0), pairs)

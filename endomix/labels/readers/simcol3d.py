@@ -15,7 +15,10 @@ name (S1) comes from the ``Frames_<S>`` folder name or from the only ``SavedPosi
 
 Conventions (checked by reprojecting depth between frames, ../shared/data/README.md):
 - ``cam.txt`` is not a row-major K: fx = fy = value 1 (= value 3) and cx = value 5, cy = value 6,
-  i.e. fx = fy = 227.60416, cx = cy = 237.5 for the 475x475 images; no distortion.
+  i.e. fx = fy = 227.60416, cx = cy = 237.5 for the 475x475 images; no distortion. Taken as given
+  in our integer-centre convention: 237.5 is not the pixel-corner centre to be moved to 237.0, since
+  the images agree better with 237.5 than with 237.0 (warped through depth and poses; the peak is
+  near 238.2; ``benchmarks/check_principal_point.py``, docs/depth.md).
 - depth is z-depth in cm; 0 (and the saturated 65535) is invalid.
 - poses are camera-to-world in Unity's left-handed frame: P' = F P F, F = diag(1,-1,1,1), then
   cam_from_world = inv(P').
