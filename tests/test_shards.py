@@ -182,6 +182,33 @@ def test_deep_verify_decodes_frames_and_checks_label_arrays(tmp_path):
     assert res.exit_code == 2 and "frame 1 does not decode" in res.output
 
 
+@pytest.mark.parametrize("encoding", ["jpeg", "raw"])
+def test_reader_gives_what_h5py_slicing_and_the_bgr_decode_gave(tmp_path, encoding):
+    import cv2
+
+    from endomix.shards.reader import decode_frame
+
+    _build(tmp_path / "d", encoding=encoding)
+    ds = ShardDataset(tmp_path / "d")
+    with h5py.File(tmp_path / "d" / "shard-00000.h5", "r") as f:
+        g = f["clips"]["clip1"]
+        for i, (s, t) in enumerate(g["pairs"][()]):
+            p = ds[3 + i]  # clip1's pairs follow clip0's three
+            assert p.clip_id == "clip1" and p.frames == (s, t)
+            for img, k in ((p.image_s, s), (p.image_t, t)):
+                ref = g["frames"][k]
+                if encoding == "jpeg":  # the path before: BGR decode, then BGR->RGB
+                    ref = cv2.cvtColor(cv2.imdecode(ref, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+                assert img.dtype == np.uint8 and img.flags.writeable
+                np.testing.assert_array_equal(img, ref)
+            np.testing.assert_array_equal(p.mask_t, g["fov_masks"][t].astype(bool))
+            assert p.mask_t.dtype == bool
+        buf = g["frames"][0]
+    if encoding == "jpeg":
+        with pytest.raises(InputError, match="could not be decoded; run `endomix verify --deep`"):
+            decode_frame(buf[: len(buf) // 3])  # truncated JPEG
+
+
 def test_readers_refuse_a_shard_that_differs_from_its_manifest(tmp_path):
     from typer.testing import CliRunner
 

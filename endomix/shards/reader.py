@@ -31,11 +31,16 @@ from endomix.shards.format import (
 
 
 def decode_frame(buf: np.ndarray) -> np.ndarray:
-    """PNG/JPEG bytes to an RGB uint8 image."""
-    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR)
+    """PNG/JPEG bytes to an RGB uint8 image.
+
+    OpenCV decodes straight to RGB (no BGR->RGB pass). JPEG decoding is libjpeg-turbo's own cost
+    here: PIL and torchvision's ``decode_jpeg`` (one frame or both of a pair per call) gave the same
+    pixels at the same or a higher cost (docs/benchmarks.md, "Shard reads").
+    """
+    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
     if img is None:
-        raise InputError("a stored frame could not be decoded; run `endomix verify` on the dataset")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        raise InputError("a stored frame could not be decoded; run `endomix verify --deep` on the dataset")
+    return img
 
 
 def load_manifest(dataset: str | Path) -> dict:
@@ -141,9 +146,27 @@ class _OpenClip:
         self.camera_model = str(g.attrs.get("camera_model", ""))
         self.quality = {k: g["corr_quality"][k] for k in g["corr_quality"]} if "corr_quality" in g else None
         self.frame_ids = g["frame_ids"][()] if "frame_ids" in g else None
+        self._frame_type = h5py.h5t.py_create(self.frames.dtype)  # the vlen conversion, made once
+
+    def frame(self, i: int) -> np.ndarray:
+        """Stored frame ``i``: its encoded bytes, or the (H,W,3) pixels of a raw clip."""
+        out = _read_row(self.frames, i, self._frame_type)
+        return out[0] if out.dtype == object else out.reshape(self.frames.shape[1:])
 
     def mask(self, i: int) -> np.ndarray:
-        return self.masks[i].astype(bool)
+        return _read_row(self.masks, i).reshape(self.masks.shape[1:]).astype(bool)
+
+
+def _read_row(ds: h5py.Dataset, i: int, mtype: h5py.h5t.TypeID | None = None) -> np.ndarray:
+    """Row ``i`` of a dataset through the low-level API: the same bytes as ``ds[i]`` without h5py's
+    selection machinery, which cost as much as the row itself for a vlen frame or a mask (3 of the
+    4 reads of a pair). A fresh file space per call: nothing shared between threads."""
+    shape = (1, *ds.shape[1:])
+    fspace = ds.id.get_space()
+    fspace.select_hyperslab((i,) + (0,) * (len(shape) - 1), shape)
+    out = np.empty(shape, dtype=ds.dtype)
+    ds.id.read(h5py.h5s.create_simple(shape), fspace, out, mtype)
+    return out
 
 
 class ShardDataset:
@@ -224,8 +247,8 @@ class ShardDataset:
 
     @staticmethod
     def _frame(oc: _OpenClip, i: int, encoding: str) -> np.ndarray:
-        data = oc.frames[i]
-        return np.asarray(data) if encoding == "raw" else decode_frame(data)
+        data = oc.frame(i)
+        return data if encoding == "raw" else decode_frame(data)
 
     def pair(self, index: int) -> PairSample:
         """Read pair ``index``: both frames (decoded), masks, correspondences and geometry."""
