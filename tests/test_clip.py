@@ -152,6 +152,10 @@ def test_resample_10_to_30_fps_repeats_nearest_frames(tmp_path):
     # Repeated source frames are identical images; a new source frame is a new image.
     np.testing.assert_array_equal(c.read_frame(2), c.read_frame(4))
     assert not np.array_equal(c.read_frame(4), c.read_frame(5))
+    # A repeated frame is encoded once and written as the same bytes: OpenCV's PNG of its pixels.
+    png = cv2.imencode(".png", cv2.cvtColor(c.read_frame(2), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])[1]
+    for k in (2, 3, 4):
+        assert c.frame_path(k).read_bytes() == png.tobytes()
     assert np.allclose(c.timestamps_s, np.arange(30) / 30)
     assert np.allclose(c.meta["source_timestamps_s"], src_ts[list(c.source_frame_indices)])
 

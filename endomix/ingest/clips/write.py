@@ -13,7 +13,6 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.imagefiles import imwrite
 from endomix.ingest.clips.config import ClipConfig, output_size
 from endomix.ingest.clips.inputs import _config_digest
 from endomix.ingest.clips.layout import CLIP_SCHEMA, SCHEMA_VERSION
@@ -45,10 +44,17 @@ def _clip_complete(folder: Path, expect: dict[str, Any]) -> bool:
     )
 
 
-def _write_png(path: Path, rgb_or_gray: np.ndarray, compression: int) -> None:
+def _png_bytes(rgb_or_gray: np.ndarray, compression: int) -> np.ndarray:
+    """PNG bytes of an RGB or grey frame (deterministic: same pixels and compression, same bytes)."""
     img = rgb_or_gray if rgb_or_gray.ndim == 2 else cv2.cvtColor(rgb_or_gray, cv2.COLOR_RGB2BGR)
-    if not imwrite(path, img, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
-        raise InputError(f"cannot write {path} (disk full or no permission?)")
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, compression])
+    if not ok:
+        raise InputError("OpenCV could not encode a frame as PNG")
+    return buf
+
+
+def _write_png(path: Path, rgb_or_gray: np.ndarray, compression: int) -> None:
+    _png_bytes(rgb_or_gray, compression).tofile(path)
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -200,9 +206,11 @@ def _write_clips(
     try:
         for i, (_, frame) in enumerate(progress(frames, desc=path.name, total=last_needed + 1, unit="frame")):
             if i in uses:
-                small = _resize(frame, size)
+                # Encoded once: up-sampling repeats a source frame (3 times from 10 to 30 fps), and
+                # the PNG encoding was 60% of `clip`'s time on the real video (docs/benchmarks.md).
+                png = _png_bytes(_resize(frame, size), cfg.png_compression)
                 for p, k in uses[i]:
-                    _write_png(tmp_dirs[p] / "frames" / f"{k:06d}.png", small, cfg.png_compression)
+                    png.tofile(tmp_dirs[p] / "frames" / f"{k:06d}.png")
             for p in finish_at.get(i, []):
                 meta = plans[p]
                 _atomic_json(tmp_dirs[p] / "clip.json", meta)
