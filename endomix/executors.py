@@ -3,6 +3,12 @@
 All executors take a picklable top-level function and a list of argument tuples and return results
 in input order, so the output of a build does not depend on the executor. Ray is imported only when
 asked for.
+
+``pipeline`` (local only) splits the cores between two stages of consecutive jobs instead of running
+whole jobs side by side: :func:`run_pipelined` runs a ``prepare`` stage of job ``i+1`` (for SfM,
+the seed matching, which fills the clip's cache) in ``workers - 1`` side processes while job ``i``
+runs in this process, at most ``workers - 1`` jobs ahead. The prepare stage only warms a cache that
+the job reads through, so the results are the same as a serial run.
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -28,12 +35,16 @@ class ExecutorConfig:
     ray_address: str | None = None
     num_cpus_per_task: float = 1.0
     num_gpus_per_task: float = 0.0
+    pipeline: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in ("local", "ray"):
             raise InputError(f"--executor must be local or ray, got {self.kind!r}")
         if not isinstance(self.workers, int) or self.workers < 1:
             raise InputError(f"--workers must be at least 1, got {self.workers}")
+        if self.pipeline and (self.kind != "local" or self.workers < 2):
+            raise InputError(f"--pipeline needs --executor local and --workers 2 or more (got {self.kind}, "
+                             f"{self.workers}): one process runs the jobs, the others their next prepare stage")
 
 
 def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], cfg: ExecutorConfig, desc: str = "jobs") -> list[Any]:
@@ -49,6 +60,39 @@ def run_jobs(fn: Callable[..., Any], jobs: Sequence[tuple], cfg: ExecutorConfig,
         futures = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
         for fut in progress(as_completed(futures), desc=desc, total=len(jobs)):
             results[futures[fut]] = fut.result()
+    return results
+
+
+def run_pipelined(prepare: Callable[..., Any], prepare_jobs: Sequence[tuple], fn: Callable[..., Any],
+                  jobs: Sequence[tuple], cfg: ExecutorConfig, desc: str = "jobs") -> list[Any]:
+    """Run ``fn(*jobs[i])`` in this process, in order, each after ``prepare(*prepare_jobs[i])``
+    finished in one of ``cfg.workers - 1`` side processes; results come back in job order.
+
+    At most ``cfg.workers - 1`` prepare stages run or wait beyond the job in progress, so memory
+    stays bounded. ``prepare`` returns nothing that is used: a prepare stage that fails is logged
+    and its job runs anyway (doing the work itself, and failing the same way if it must).
+    """
+    if len(prepare_jobs) != len(jobs):
+        raise ValueError("one prepare job per job")
+    if not jobs:
+        return []
+    ahead = max(1, cfg.workers - 1)
+    results: list[Any] = []
+    with ProcessPoolExecutor(max_workers=ahead) as pool:
+        futures: dict[int, Any] = {}
+        for i in progress(range(len(jobs)), desc=desc, total=len(jobs)):
+            for j in range(len(futures), min(len(jobs), i + 1 + ahead)):
+                try:
+                    futures[j] = pool.submit(prepare, *prepare_jobs[j])
+                except BrokenProcessPool:  # a side process died (e.g. out of memory): jobs go on alone
+                    futures[j] = None
+            try:
+                if futures[i] is not None:
+                    futures[i].result()
+            except Exception as exc:  # noqa: BLE001 - the job itself redoes (or reports) the work
+                log.info("prepare stage of job %d failed (%s: %s); the job does it itself", i,
+                         type(exc).__name__, exc)
+            results.append(fn(*jobs[i]))
     return results
 
 

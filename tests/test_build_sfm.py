@@ -4,6 +4,7 @@ failures, keypoint merging, visibility and occlusion rules."""
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -248,6 +249,27 @@ def test_ray_executor_gives_the_same_dataset(local_build, small_clips, tmp_path)
     out, man = local_build
     man2 = build_sfm(small_clips[:2], tmp_path / "ray", SIFT, ExecutorConfig(kind="ray", workers=2))
     assert [s["sha256"] for s in man2["shards"]] == [s["sha256"] for s in man["shards"][:2]]
+
+
+def test_pipelined_build_gives_the_same_bytes_with_matches_handed_over_by_the_cache(local_build, small_clips,
+                                                                                  tmp_path, caplog):
+    from typer.testing import CliRunner
+
+    from endomix.cli import app
+    from endomix.labels.sfm.build import build_sfm
+
+    out, man = local_build
+    caplog.set_level(logging.INFO, logger="endomix")
+    got = build_sfm(small_clips, tmp_path / "p", SIFT, ExecutorConfig(workers=2, pipeline=True))
+    assert [s["sha256"] for s in got["shards"]] == [s["sha256"] for s in man["shards"]]
+    assert got["failures"] == man["failures"]
+    # every clip was mapped from matches the side process had put in its cache
+    assert sum("seed matches read from the cache" in m for m in caplog.messages) == 3
+    r = CliRunner().invoke(app, ["build-sfm", str(small_clips[0]), "--out", str(tmp_path / "c"), "--pipeline"])
+    assert r.exit_code == 2 and "--pipeline needs --executor local and --workers 2 or more" in r.output
+    with pytest.raises(InputError, match="--pipeline hands the seed matches over through the seed cache"):
+        build_sfm(small_clips[:1], tmp_path / "nc", SIFT, ExecutorConfig(workers=2, pipeline=True),
+                  use_cache=False)
 
 
 def test_cli_build_sfm_and_bad_camera(small_clips, tmp_path):

@@ -294,6 +294,35 @@ def test_reader_is_safe_in_dataloader_workers(tmp_path):
     assert got_n.tolist() == [s[1] for s in serial]
 
 
+def _prepare(marks, j):
+    """A prepare stage that leaves a mark; job 3's fails (its job must run anyway)."""
+    (marks / f"prep{j}").write_text("")
+    if j == 3:
+        raise RuntimeError("side stage broke")
+
+
+def _job(marks, i):
+    """The job: its prepare is done; returns the highest prepare started so far."""
+    assert (marks / f"prep{i}").exists()
+    return i, max(int(p.name[4:]) for p in marks.glob("prep*"))
+
+
+def test_pipelined_runs_each_job_after_its_prepare_and_at_most_workers_minus_one_ahead(tmp_path):
+    from endomix.executors import run_pipelined
+
+    for workers in (2, 3):
+        marks = tmp_path / f"w{workers}"
+        marks.mkdir()
+        got = run_pipelined(_prepare, [(marks, j) for j in range(6)], _job, [(marks, i) for i in range(6)],
+                            ExecutorConfig(workers=workers, pipeline=True))
+        assert [i for i, _ in got] == list(range(6))  # in order, prepare failure of job 3 tolerated
+        assert all(i <= seen <= i + workers - 1 for i, seen in got)  # bounded look-ahead
+    with pytest.raises(InputError, match="--pipeline needs --executor local and --workers 2 or more"):
+        ExecutorConfig(workers=1, pipeline=True)
+    with pytest.raises(InputError, match="--pipeline needs"):
+        ExecutorConfig(kind="ray", workers=2, pipeline=True)
+
+
 def test_domain_filter(tmp_path):
     _build(tmp_path / "d")
     assert len(ShardDataset(tmp_path / "d", domains=["other"])) == 0

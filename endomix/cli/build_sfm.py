@@ -29,6 +29,9 @@ Camera = Annotated[str | None, _Opt("--camera", help="SIMPLE_RADIAL (default), P
                                     "(3x3, at the clip's size) of known intrinsics held fixed.")]
 Workers = Annotated[int, _Opt("--workers", help="Clips in parallel (local processes or Ray CPUs).")]
 Executor = Annotated[str, _Opt("--executor", help="local or ray.")]
+Pipeline = Annotated[bool, _Opt("--pipeline", help="With --workers N (local): map each clip in this process "
+                                "while N-1 side processes match the next clip(s), instead of N whole clips "
+                                "side by side. Same output bytes.")]
 RayAddress = Annotated[str | None, _Opt("--ray-address", help="Join this Ray cluster.")]
 Domain = Annotated[str | None, _Opt("--domain", help="Domain name stored with the clips.")]
 Seed = Annotated[int | None, _Opt("--seed", help="Seed of every random choice.")]
@@ -66,6 +69,7 @@ def register(app: typer.Typer) -> None:
         camera: Camera = None,
         workers: Workers = 1,
         executor: Executor = "local",
+        pipeline: Pipeline = False,
         ray_address: RayAddress = None,
         domain: Domain = None,
         seed: Seed = None,
@@ -105,7 +109,7 @@ def register(app: typer.Typer) -> None:
                 "mask": str(mask.resolve()) if mask is not None else None,
             }, section=section)
             ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]
-                                ray_address=ray_address)
+                                ray_address=ray_address, pipeline=pipeline)
             man = build_sfm([str(c) for c in clips], out, cfg, ex, cache_dir=cache_dir, keep_cache=keep_cache)
             rows = [{"clip": s["file"], "pairs": s["pairs"], "correspondences": s["correspondences"],
                      "failed": len(s["failures"])} for s in man["shards"]]

@@ -24,7 +24,7 @@ import numpy as np
 
 from endomix import __version__
 from endomix.errors import EndomixError, InputError
-from endomix.executors import ExecutorConfig, run_jobs
+from endomix.executors import ExecutorConfig, run_jobs, run_pipelined
 from endomix.locking import output_lock
 from endomix.shards.format import MANIFEST_NAME, MANIFEST_SCHEMA, SCHEMA_VERSION, ClipRecord
 from endomix.shards.reader import open_shard, sha256_file
@@ -137,13 +137,22 @@ def _build_key(spec: BuildSpec, units: list[Any]) -> dict[str, Any]:
     }
 
 
+def prepare_units(prepare: Callable[[Any, Any], None], units: list[Any], config: Any) -> None:
+    """Run a producer's prepare stage on each unit of one shard (top-level: it pickles into workers)."""
+    for unit in units:
+        prepare(unit, config)
+
+
 def build_dataset(out_dir: str | Path, units: list[Any], produce: Producer, config: Any, spec: BuildSpec,
-                  executor: ExecutorConfig | None = None, extra_manifest: dict[str, Any] | None = None
-                  ) -> dict[str, Any]:
+                  executor: ExecutorConfig | None = None, extra_manifest: dict[str, Any] | None = None,
+                  prepare: Callable[[Any, Any], None] | None = None) -> dict[str, Any]:
     """Build (or finish building) a dataset in ``out_dir``; returns the manifest.
 
     Re-running with the same inputs and settings skips finished shards. Re-running into a folder
-    built with different inputs or settings is refused rather than mixing two builds.
+    built with different inputs or settings is refused rather than mixing two builds. ``prepare``
+    (``prepare(unit, config)``, picklable) is a stage of the producer that only warms a cache the
+    producer reads through; with ``executor.pipeline`` it runs for the next shard's units in side
+    processes while this shard is produced (:func:`endomix.executors.run_pipelined`).
     """
     out = Path(out_dir)
     if not units:
@@ -151,7 +160,7 @@ def build_dataset(out_dir: str | Path, units: list[Any], produce: Producer, conf
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder; choose another path")
     with output_lock(out):
-        manifest = _build_locked(out, units, produce, config, spec, executor)
+        manifest = _build_locked(out, units, produce, config, spec, executor, prepare)
         if extra_manifest:
             manifest.update(extra_manifest)
         _atomic_write(out / MANIFEST_NAME, json.dumps(manifest, indent=2, sort_keys=True))
@@ -159,7 +168,8 @@ def build_dataset(out_dir: str | Path, units: list[Any], produce: Producer, conf
 
 
 def _build_locked(out: Path, units: list[Any], produce: Producer, config: Any, spec: BuildSpec,
-                  executor: ExecutorConfig | None) -> dict[str, Any]:
+                  executor: ExecutorConfig | None, prepare: Callable[[Any, Any], None] | None
+                  ) -> dict[str, Any]:
     key = json.loads(json.dumps(_build_key(spec, units), sort_keys=True, default=str))
     key_path = out / BUILD_KEY_NAME
     if key_path.exists():
@@ -186,7 +196,12 @@ def _build_locked(out: Path, units: list[Any], produce: Producer, config: Any, s
         jobs.append((si, (str(out), si, start, units[start:start + n], produce, config, spec)))
     if done:
         log.info("resuming: %d of %d shards already complete", len(done), len(done) + len(jobs))
-    results = run_jobs(build_shard, [j for _, j in jobs], executor or ExecutorConfig(), desc=spec.command)
+    ex = executor or ExecutorConfig()
+    if ex.pipeline and prepare is not None:
+        results = run_pipelined(prepare_units, [(prepare, j[3], config) for _, j in jobs], build_shard,
+                                [j for _, j in jobs], ex, desc=spec.command)
+    else:
+        results = run_jobs(build_shard, [j for _, j in jobs], ex, desc=spec.command)
     for (si, _), summary in zip(jobs, results, strict=True):
         done[si] = summary
     shards = [done[i] for i in sorted(done)]

@@ -207,7 +207,7 @@ def _write_clips(
         for i, (_, frame) in enumerate(progress(frames, desc=path.name, total=last_needed + 1, unit="frame")):
             if i in uses:
                 # Encoded once: up-sampling repeats a source frame (3 times from 10 to 30 fps), and
-                # the PNG encoding was 60% of `clip`'s time on the real video (docs/benchmarks.md).
+                # encoding each copy was a third of `clip`'s time on the real video (docs/benchmarks.md).
                 png = _png_bytes(_resize(frame, size), cfg.png_compression)
                 for p, k in uses[i]:
                     png.tofile(tmp_dirs[p] / "frames" / f"{k:06d}.png")

@@ -92,14 +92,31 @@ def _cache_key(cfg: SfmConfig, clip, device: str) -> dict[str, Any]:
             "device": device, "clip": clip.clip_id, "clip_sha256": h.hexdigest(), **fields}
 
 
-def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
-                     export_dir: str | Path | None = None,
-                     rng: np.random.Generator | None = None,
-                     cache_dir: str | Path | None = None) -> ClipResult:
-    """Run the SfM pipeline on one clip folder; raise InputError when it cannot be labelled.
+@dataclass
+class SeedStage:
+    """A clip's seed stage: its frames and mask, the pair graph and the seed matches."""
 
-    ``matcher = "auto"`` is resolved for this machine first (logged, and recorded with its reason in
-    the record's provenance). With ``cache_dir`` the seed features and matches are cached there.
+    clip: Any
+    cfg: SfmConfig  # with ``auto`` resolved
+    requested: str
+    reason: str
+    device: str
+    frames: list[np.ndarray]
+    mask: np.ndarray
+    camera: CameraSpec
+    prior: FocalPrior
+    pairs: np.ndarray
+    matcher: object
+    cache: Any
+    graph: Any
+    seconds: dict[str, float]
+
+
+def seed_stage(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | None = None) -> SeedStage:
+    """Load a clip and match its SfM pairs with the seed matcher (through the cache when given).
+
+    The first half of :func:`reconstruct_clip`; :func:`prefetch_seed` runs it alone to fill the
+    cache of the next clip while this one is mapped (``build_sfm`` with ``pipeline``).
     """
     from endomix.ingest.clips import load_clip
 
@@ -121,7 +138,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         mask = clip.fov_mask()
     if mask.shape != (h, w):
         raise InputError(f"clip {clip.clip_id}: fov_mask.png is {mask.shape[::-1]}, frames are {w}x{h}")
-    camera = parse_camera(cfg.camera, w, h)
+    camera = parse_camera(cfg.camera, w, h)  # a bad --camera fails here, before the matching
     prior = focal_prior(mask, cfg.fov_deg)
     pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
     matcher = make_matcher(cfg, device)
@@ -134,6 +151,25 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     graph = match_clip(matcher, frames, [mask] * len(frames), pairs, cfg.cell_px, cfg.mask_erode_px, cache)
     t2 = time.perf_counter()
     log.info("%s: %d pairs, %d matches", clip.clip_id, len(pairs), graph.num_matches)
+    return SeedStage(clip, cfg, requested, reason, device, frames, mask, camera, prior, pairs, matcher, cache, graph,
+                     {"load": t1 - t0, "matching": t2 - t1})
+
+
+def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
+                     export_dir: str | Path | None = None,
+                     rng: np.random.Generator | None = None,
+                     cache_dir: str | Path | None = None) -> ClipResult:
+    """Run the SfM pipeline on one clip folder; raise InputError when it cannot be labelled.
+
+    ``matcher = "auto"`` is resolved for this machine first (logged, and recorded with its reason in
+    the record's provenance). With ``cache_dir`` the seed features and matches are cached there.
+    """
+    st = seed_stage(clip_path, cfg, cache_dir)
+    clip, cfg, requested, reason, device = st.clip, st.cfg, st.requested, st.reason, st.device
+    frames, mask, camera, prior, pairs = st.frames, st.mask, st.camera, st.prior, st.pairs
+    matcher, cache, graph = st.matcher, st.cache, st.graph
+    h, w = frames[0].shape[:2]
+    t2 = time.perf_counter()
     model = reconstruct(graph, np.arange(len(frames)), w, h, camera, cfg, seed, export_dir, frames)
     need = max(cfg.min_registered, int(np.ceil(cfg.min_registered_ratio * len(frames))))
     model, intrinsics = trust_intrinsics(model, graph, camera, prior, cfg, seed, need, export_dir, frames)
@@ -148,7 +184,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         raise InputError(f"SfM registered {n_reg} frames but no pair kept >= {cfg.min_corr_per_pair} "
                          "correspondences after the visibility, occlusion and RANSAC checks")
     # Timings and cache hits are logged, never stored: the shard's bytes depend on the inputs only.
-    seconds = {"load": t1 - t0, "matching": t2 - t1, "mapping": t3 - t2, "labelling": t4 - t3}
+    seconds = {**st.seconds, "mapping": t3 - t2, "labelling": t4 - t3}
     log.info("%s: %s; cache hits %s", clip.clip_id, ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items()),
              cache.hits if cache is not None else "-")
     quality = {
@@ -291,6 +327,16 @@ def produce_sfm(unit: dict[str, Any], rng: np.random.Generator, config: Producer
     return [res.record]
 
 
+def prefetch_seed(unit: dict[str, Any], config: ProducerConfig) -> None:
+    """The pipelined build's prepare stage: match one clip into its seed cache, nothing else.
+
+    :func:`produce_sfm` then reads the matches back from the cache (the same graph), so the
+    matching of clip ``i+1`` runs in a side process while clip ``i`` is mapped and labelled.
+    """
+    if config.cache_dir is not None:
+        seed_stage(unit["path"], config.sfm, Path(config.cache_dir) / unit["id"])
+
+
 def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
               executor: ExecutorConfig | None = None, cache_dir: str | Path | None = None,
               keep_cache: bool = False, use_cache: bool = True) -> dict[str, Any]:
@@ -299,6 +345,8 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     ``matcher = "auto"`` is resolved once for this machine (logged; the choice and its reason go to
     the manifest's ``seed_matcher``). Seed caches live in ``cache_dir`` (default ``OUT/cache``), one
     folder per clip, and are removed when the clip's shard is complete unless ``keep_cache``.
+    ``executor.pipeline`` matches the next clip(s) into their caches in ``workers - 1`` side
+    processes while this one is mapped; it needs the cache, and writes the same bytes.
     """
     from endomix.ingest.clips import find_clips, load_clip
     from endomix.shards.builder import BuildSpec, build_dataset
@@ -325,8 +373,11 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
 
         resolve(cfg.matcher.split("+")[-1], cfg.weights)
     ex = executor or ExecutorConfig()
+    if ex.pipeline and not use_cache:
+        raise InputError("--pipeline hands the seed matches over through the seed cache: build with the "
+                         "cache (the default) or without --pipeline")
     if ex.num_gpus_per_task == 0 and device == "cuda":
-        ex = ExecutorConfig(ex.kind, ex.workers, ex.ray_address, ex.num_cpus_per_task, 1.0)
+        ex = replace(ex, num_gpus_per_task=1.0)
     out = Path(out)
     spec = BuildSpec(command="build-sfm", config=to_dict(cfg), seed=cfg.seed, units_per_shard=1,
                      encoding="png")
@@ -334,7 +385,8 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     cache_root = Path(cache_dir) if cache_dir is not None else out / CACHE_DIR
     producer = ProducerConfig(cfg, colmap_dir, str(cache_root.resolve()) if use_cache else None)
     seed_info = {"requested": requested, "chosen": cfg.matcher, "reason": reason, "device": device}
-    man = build_dataset(out, units, produce_sfm, producer, spec, ex, extra_manifest={"seed_matcher": seed_info})
+    man = build_dataset(out, units, produce_sfm, producer, spec, ex, extra_manifest={"seed_matcher": seed_info},
+                        prepare=prefetch_seed)
     man = record_intrinsics(out, man)
     if use_cache and not keep_cache:
         from endomix.labels.sfm.cache import remove
