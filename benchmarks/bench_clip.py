@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -31,6 +30,9 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from childrun import run_endomix  # noqa: E402
 
 from endomix.ingest.clips import ClipConfig  # noqa: E402
 from endomix.ingest.clips.config import output_size  # noqa: E402
@@ -43,17 +45,8 @@ VIDEO = ROOT.parent / "shared" / "data" / "surgery-video" / "short_source.mp4"
 
 def end_to_end(video: Path, size: str, out: Path) -> dict:
     """Run the CLI in a child; wall seconds, output frames and the child's peak RSS."""
-    cmd = [sys.executable, "-m", "endomix", "clip", str(video), "--out", str(out), "--seconds", "1",
-           "--keep-tail", "-q"] + ([] if size == "none" else ["--size", size])
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    t = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t
-    err = proc.stderr.read().decode() if proc.stderr else ""
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise SystemExit(f"endomix clip failed ({proc.returncode}): {err.strip()}")
+    wall, usage = run_endomix(["clip", str(video), "--out", str(out), "--seconds", "1", "--keep-tail", "-q"]
+                              + ([] if size == "none" else ["--size", size]))
     frames = len(list(out.glob("*/frames/*.png")))
     return {"wall_s": wall, "frames": frames, "fps": frames / wall, "peak_rss_mb": usage.ru_maxrss / 1024}
 
