@@ -78,7 +78,8 @@ def run_pipelined(prepare: Callable[..., Any], prepare_jobs: Sequence[tuple], fn
         return []
     ahead = max(1, cfg.workers - 1)
     results: list[Any] = []
-    with ProcessPoolExecutor(max_workers=ahead) as pool:
+    pool = ProcessPoolExecutor(max_workers=ahead)
+    try:
         futures: dict[int, Any] = {}
         for i in progress(range(len(jobs)), desc=desc, total=len(jobs)):
             for j in range(len(futures), min(len(jobs), i + 1 + ahead)):
@@ -93,6 +94,9 @@ def run_pipelined(prepare: Callable[..., Any], prepare_jobs: Sequence[tuple], fn
                 log.info("prepare stage of job %d failed (%s: %s); the job does it itself", i,
                          type(exc).__name__, exc)
             results.append(fn(*jobs[i]))
+    finally:
+        # On an interrupt, queued prepare stages are dropped, not run first.
+        pool.shutdown(wait=True, cancel_futures=True)
     return results
 
 
