@@ -29,18 +29,21 @@ from endomix.shards.format import (
     PairSample,
 )
 
+# OpenCV >= 4.11 decodes straight to RGB; older ones decode BGR and swap (the same pixels).
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
 
 def decode_frame(buf: np.ndarray) -> np.ndarray:
     """PNG/JPEG bytes to an RGB uint8 image.
 
-    OpenCV decodes straight to RGB (no BGR->RGB pass). JPEG decoding is libjpeg-turbo's own cost
-    here: PIL and torchvision's ``decode_jpeg`` (one frame or both of a pair per call) gave the same
-    pixels at the same or a higher cost (docs/benchmarks.md, "Shard reads").
+    JPEG decoding is libjpeg-turbo's own cost here whichever library calls it: PIL was slower and
+    torchvision's (deprecated) ``decode_jpeg`` no faster per pair (docs/benchmarks.md, "Shard reads").
     """
-    img = cv2.imdecode(np.asarray(buf, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
+    buf = np.asarray(buf, dtype=np.uint8)
+    img = cv2.imdecode(buf, _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR)
     if img is None:
         raise InputError("a stored frame could not be decoded; run `endomix verify --deep` on the dataset")
-    return img
+    return img if _IMREAD_RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def load_manifest(dataset: str | Path) -> dict:
