@@ -45,7 +45,7 @@ VIDEO = ROOT.parent / "shared" / "data" / "surgery-video" / "short_source.mp4"
 
 def end_to_end(video: Path, size: str, out: Path) -> dict:
     """Run the CLI in a child; wall seconds, output frames and the child's peak RSS."""
-    wall, usage = run_endomix(["clip", str(video), "--out", str(out), "--seconds", "1", "--keep-tail", "-q"]
+    wall, usage, _ = run_endomix(["clip", str(video), "--out", str(out), "--seconds", "1", "--keep-tail", "-q"]
                               + ([] if size == "none" else ["--size", size]))
     frames = len(list(out.glob("*/frames/*.png")))
     return {"wall_s": wall, "frames": frames, "fps": frames / wall, "peak_rss_mb": usage.ru_maxrss / 1024}

@@ -12,9 +12,10 @@ folder and its own child process (``--configs``, default all four):
 
 Reported per configuration: wall seconds, CPU seconds of the child and of its waited-for
 descendants (local pools; Ray's worker processes are not descendants, so ``ray2`` shows the
-driver's only), the largest peak RSS of one process, and the shards' SHA-256 (every configuration
-must write the same bytes). On a shared machine compare rows of one run only; the load average is
-printed at the start and end.
+driver's only), the largest peak RSS of one process, the stage seconds each clip logged (summed;
+with ``pipe2`` the matching there is the cache read, the matching itself ran in the side process)
+and the shards' SHA-256 (every configuration must write the same bytes). On a shared machine
+compare rows of one run only; the load average is printed at the start and end.
 
 Run: .venv/bin/python benchmarks/bench_sfm_clips.py [--clips 4] [--frames 60] [--size 256]
      [--configs w1,w2,pipe2,ray2] [--work DIR] [--json out.json]
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -36,6 +38,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from childrun import run_endomix  # noqa: E402
 
+STAGE_LINE = re.compile(r": load ([\d.]+) s, matching ([\d.]+) s, mapping ([\d.]+) s, labelling ([\d.]+) s")
 CONFIGS = {
     "w1": ["--workers", "1"],
     "w2": ["--workers", "2"],
@@ -64,11 +67,15 @@ def make_clips(root: Path, n: int, frames: int, size: int) -> list[Path]:
 def build(clips: list[Path], out: Path, flags: list[str]) -> dict:
     """One ``build-sfm`` in a child process: wall, CPU of the process tree, peak RSS, shard hashes."""
     shutil.rmtree(out, ignore_errors=True)
-    wall, usage = run_endomix(["build-sfm", *map(str, clips), "--out", str(out), "--matcher", "sift", "-q", *flags])
+    wall, usage, log = run_endomix(["build-sfm", *map(str, clips), "--out", str(out), "--matcher", "sift", *flags])
+    # per clip, as reconstruct_clip logs it in the process that maps the clip
+    stages = [tuple(map(float, m)) for m in STAGE_LINE.findall(log)]
     man = json.loads((out / "manifest.json").read_text())
     return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "peak_rss_mb": usage.ru_maxrss / 1024,
             "clips": man["totals"]["clips"], "pairs": man["totals"]["pairs"],
-            "sha256": [s["sha256"] for s in man["shards"]]}
+            "sha256": [s["sha256"] for s in man["shards"]],
+            "stage_s": {k: float(sum(st[j] for st in stages))
+                        for j, k in enumerate(("load", "matching", "mapping", "labelling"))} if stages else {}}
 
 
 def main() -> None:
@@ -104,6 +111,9 @@ def main() -> None:
             print(f"{name:6s} {' '.join(CONFIGS[name]):32s} {row['wall_s']:7.1f} s wall  {row['cpu_s']:7.1f} s CPU  "
                   f"peak RSS {row['peak_rss_mb']:5.0f} MB  {row['clips']} clips {row['pairs']} pairs  "
                   f"load {row['load_after']:.1f}", flush=True)
+            if row["stage_s"]:
+                print("       stages summed over clips, in the mapping process: "
+                      + ", ".join(f"{k} {v:.1f} s" for k, v in row["stage_s"].items()), flush=True)
     finally:
         if tmp is not None:
             tmp.cleanup()

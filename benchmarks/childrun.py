@@ -12,9 +12,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_endomix(args: list[str]) -> tuple[float, resource.struct_rusage]:
-    """``python -m endomix ARGS`` with this checkout first on the path: wall seconds and the child's
-    rusage (CPU of it and its waited-for descendants, its peak RSS). Exits with its stderr on failure."""
+def run_endomix(args: list[str]) -> tuple[float, resource.struct_rusage, str]:
+    """``python -m endomix ARGS`` with this checkout first on the path: wall seconds, the child's
+    rusage (CPU of it and its waited-for descendants, its peak RSS) and its log (stderr). Exits with
+    the log's tail on failure."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     t = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "endomix", *args], env=env, stdout=subprocess.DEVNULL,
@@ -25,4 +26,4 @@ def run_endomix(args: list[str]) -> tuple[float, resource.struct_rusage]:
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
         raise SystemExit(f"endomix {' '.join(args[:1])} failed ({code}): {err.strip()[-500:]}")
-    return wall, usage
+    return wall, usage, err

@@ -65,15 +65,24 @@ class FeatureCache:
     # -------------------------------------------------------------- reading
 
     def _read(self, name: str, path: str) -> Any:
+        entries = self._read_all(name, [path])
+        return None if entries is None else entries[0]
+
+    def _read_all(self, name: str, paths: list[str]) -> list[dict[str, np.ndarray]] | None:
+        """The entries ``paths`` of one file, opened once (a whole clip's graph is ~1000 entries, and
+        opening the file for each took 15 s of a 4-clip pipelined build); None if any is missing."""
         p = self.folder / name
         if not p.exists():
             return None
         try:
             with self._h5.File(p, "r") as f:
-                if path not in f:
-                    return None
-                g = f[path]
-                return {k: np.asarray(g[k]) for k in g if isinstance(g[k], self._h5.Dataset)}
+                out = []
+                for path in paths:
+                    if path not in f:
+                        return None
+                    g = f[path]
+                    out.append({k: np.asarray(g[k]) for k in g if isinstance(g[k], self._h5.Dataset)})
+                return out
         except OSError:
             return None
 
@@ -101,17 +110,16 @@ class FeatureCache:
         """The whole cached KeypointGraph (matchers without per-image features), or None if incomplete."""
         from endomix.labels.sfm.keypoints import KeypointGraph
 
-        kps = []
-        for fr in frame_ids:
-            d = self._read(FEATURES_H5, image_name(fr))
-            if d is None:
-                return None
-            kps.append(d["keypoints"].astype(np.float32).reshape(-1, 2))
+        feats = self._read_all(FEATURES_H5, [image_name(fr) for fr in frame_ids])
+        if feats is None:
+            return None
+        kps = [d["keypoints"].astype(np.float32).reshape(-1, 2) for d in feats]
+        pairs_found = self._read_all(MATCHES_H5, [f"{image_name(frame_ids[a])}/{image_name(frame_ids[b])}"
+                                                  for a, b in np.asarray(pairs).reshape(-1, 2)])
+        if pairs_found is None:
+            return None
         matches, scores = [], []
-        for a, b in np.asarray(pairs).reshape(-1, 2):
-            d = self._read(MATCHES_H5, f"{image_name(frame_ids[a])}/{image_name(frame_ids[b])}")
-            if d is None:
-                return None
+        for d in pairs_found:
             m, sc = from_matches0(d["matches0"], d["matching_scores0"])
             matches.append(m)
             scores.append(sc)
