@@ -182,6 +182,33 @@ def test_deep_verify_decodes_frames_and_checks_label_arrays(tmp_path):
     assert res.exit_code == 2 and "frame 1 does not decode" in res.output
 
 
+@pytest.mark.parametrize("encoding", ["jpeg", "raw"])
+def test_reader_gives_what_h5py_slicing_and_the_bgr_decode_gave(tmp_path, encoding):
+    import cv2
+
+    from endomix.shards.reader import decode_frame
+
+    _build(tmp_path / "d", encoding=encoding)
+    ds = ShardDataset(tmp_path / "d")
+    with h5py.File(tmp_path / "d" / "shard-00000.h5", "r") as f:
+        g = f["clips"]["clip1"]
+        for i, (s, t) in enumerate(g["pairs"][()]):
+            p = ds[3 + i]  # clip1's pairs follow clip0's three
+            assert p.clip_id == "clip1" and p.frames == (s, t)
+            for img, k in ((p.image_s, s), (p.image_t, t)):
+                ref = g["frames"][k]
+                if encoding == "jpeg":  # the path before: BGR decode, then BGR->RGB
+                    ref = cv2.cvtColor(cv2.imdecode(ref, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+                assert img.dtype == np.uint8 and img.flags.writeable
+                np.testing.assert_array_equal(img, ref)
+            np.testing.assert_array_equal(p.mask_t, g["fov_masks"][t].astype(bool))
+            assert p.mask_t.dtype == bool
+        buf = g["frames"][0]
+    if encoding == "jpeg":
+        with pytest.raises(InputError, match="could not be decoded; run `endomix verify --deep`"):
+            decode_frame(buf[: len(buf) // 3])  # truncated JPEG
+
+
 def test_readers_refuse_a_shard_that_differs_from_its_manifest(tmp_path):
     from typer.testing import CliRunner
 
@@ -265,6 +292,35 @@ def test_reader_is_safe_in_dataloader_workers(tmp_path):
     got_n = torch.cat([b[1] for b in loader])
     assert torch.equal(got_sums, torch.stack([s[0] for s in serial]))
     assert got_n.tolist() == [s[1] for s in serial]
+
+
+def _prepare(marks, j):
+    """A prepare stage that leaves a mark; job 3's fails (its job must run anyway)."""
+    (marks / f"prep{j}").write_text("")
+    if j == 3:
+        raise RuntimeError("side stage broke")
+
+
+def _job(marks, i):
+    """The job: its prepare is done; returns the highest prepare started so far."""
+    assert (marks / f"prep{i}").exists()
+    return i, max(int(p.name[4:]) for p in marks.glob("prep*"))
+
+
+def test_pipelined_runs_each_job_after_its_prepare_and_at_most_workers_minus_one_ahead(tmp_path):
+    from endomix.executors import run_pipelined
+
+    for workers in (2, 3):
+        marks = tmp_path / f"w{workers}"
+        marks.mkdir()
+        got = run_pipelined(_prepare, [(marks, j) for j in range(6)], _job, [(marks, i) for i in range(6)],
+                            ExecutorConfig(workers=workers, pipeline=True))
+        assert [i for i, _ in got] == list(range(6))  # in order, prepare failure of job 3 tolerated
+        assert all(i <= seen <= i + workers - 1 for i, seen in got)  # bounded look-ahead
+    with pytest.raises(InputError, match="--pipeline needs --executor local and --workers 2 or more"):
+        ExecutorConfig(workers=1, pipeline=True)
+    with pytest.raises(InputError, match="--pipeline needs"):
+        ExecutorConfig(kind="ray", workers=2, pipeline=True)
 
 
 def test_domain_filter(tmp_path):

@@ -99,8 +99,8 @@ def clip_sha256(clip) -> str:
 
 
 @dataclass
-class _Prepared:
-    """A clip loaded and seed-matched: what mapping and labelling start from."""
+class SeedStage:
+    """A clip's seed stage, loaded and seed-matched: frames, mask, prior, pair graph and seed matches."""
 
     clip: Any
     cfg: SfmConfig
@@ -122,8 +122,12 @@ class _Prepared:
         return max(self.cfg.min_registered, int(np.ceil(self.cfg.min_registered_ratio * len(self.frames))))
 
 
-def _prepare(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | None) -> _Prepared:
-    """Load a clip, its FOV mask and focal prior, and seed-match its SfM pairs (cached in ``cache_dir``)."""
+def seed_stage(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | None = None) -> SeedStage:
+    """Load a clip, its FOV mask and focal prior, and seed-match its SfM pairs (cached in ``cache_dir``).
+
+    The first half of :func:`reconstruct_clip`; :func:`prefetch_seed` runs it alone to fill the
+    cache of the next clip while this one is mapped (``build_sfm`` with ``pipeline``).
+    """
     from endomix.ingest.clips import load_clip
 
     clip = load_clip(clip_path)
@@ -157,11 +161,11 @@ def _prepare(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | None
     graph = match_clip(matcher, frames, [mask] * len(frames), pairs, cfg.cell_px, cfg.mask_erode_px, cache)
     t2 = time.perf_counter()
     log.info("%s: %d pairs, %d matches", clip.clip_id, len(pairs), graph.num_matches)
-    return _Prepared(clip, cfg, requested, reason, device, frames, mask, prior, pairs, matcher, graph, cache,
+    return SeedStage(clip, cfg, requested, reason, device, frames, mask, prior, pairs, matcher, graph, cache,
                      {"load": t1 - t0, "matching": t2 - t1})
 
 
-def _map(p: _Prepared, seed: int, export_dir: str | Path | None,
+def _map(p: SeedStage, seed: int, export_dir: str | Path | None,
          shared: dict[str, Any] | None) -> tuple[SparseModel, dict[str, Any]]:
     """Map a prepared clip: with the video's shared camera held fixed when there is one (falling back
     to the clip's own self-calibration if that does not register enough frames), else with
@@ -208,7 +212,7 @@ def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     out: dict[str, Any] = {"clip": cid, "registered_ratio": 0.0, "mean_reprojection_error": float("inf"),
                            "points3D": 0}
     try:
-        p = _prepare(clip_path, cfg, cache_dir)
+        p = seed_stage(clip_path, cfg, cache_dir)
         model, info = _map(p, seed, None, None)
         if len(model.frame_ids) < p.need:
             raise InputError(f"registered {len(model.frame_ids)} of {len(p.frames)} frames (need {p.need})")
@@ -234,7 +238,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     ``shared`` is the video's shared camera (``model``, ``K``, ``dist``, ``video``,
     ``calibration_clips``; docs/sfm.md "Shared camera"), mapped with its intrinsics held fixed.
     """
-    p = _prepare(clip_path, cfg, cache_dir)
+    p = seed_stage(clip_path, cfg, cache_dir)
     clip, cfg, frames, mask, graph, pairs, cache = p.clip, p.cfg, p.frames, p.mask, p.graph, p.pairs, p.cache
     t2 = time.perf_counter()
     model, intrinsics = _map(p, seed, export_dir, shared)
@@ -397,6 +401,16 @@ def produce_sfm(unit: dict[str, Any], rng: np.random.Generator, config: Producer
     return [res.record]
 
 
+def prefetch_seed(unit: dict[str, Any], config: ProducerConfig) -> None:
+    """The pipelined build's prepare stage: match one clip into its seed cache, nothing else.
+
+    :func:`produce_sfm` then reads the matches back from the cache (the same graph), so the
+    matching of clip ``i+1`` runs in a side process while clip ``i`` is mapped and labelled.
+    """
+    if config.cache_dir is not None:
+        seed_stage(unit["path"], config.sfm, Path(config.cache_dir) / unit["id"])
+
+
 def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
               executor: ExecutorConfig | None = None, cache_dir: str | Path | None = None,
               keep_cache: bool = False, use_cache: bool = True) -> dict[str, Any]:
@@ -405,6 +419,8 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     ``matcher = "auto"`` is resolved once for this machine (logged; the choice and its reason go to
     the manifest's ``seed_matcher``). Seed caches live in ``cache_dir`` (default ``OUT/cache``), one
     folder per clip, and are removed when the clip's shard is complete unless ``keep_cache``.
+    ``executor.pipeline`` matches the next clip(s) into their caches in ``workers - 1`` side
+    processes while this one is mapped; it needs the cache, and writes the same bytes.
     """
     from endomix.ingest.clips import find_clips, load_clip
     from endomix.shards.builder import BuildSpec, build_dataset
@@ -432,8 +448,11 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
 
         resolve(cfg.matcher.split("+")[-1], cfg.weights)
     ex = executor or ExecutorConfig()
+    if ex.pipeline and not use_cache:
+        raise InputError("--pipeline hands the seed matches over through the seed cache: build with the "
+                         "cache (the default) or without --pipeline")
     if ex.num_gpus_per_task == 0 and device == "cuda":
-        ex = ExecutorConfig(ex.kind, ex.workers, ex.ray_address, ex.num_cpus_per_task, 1.0)
+        ex = replace(ex, num_gpus_per_task=1.0)
     out = Path(out)
     spec = BuildSpec(command="build-sfm", config=to_dict(cfg), seed=cfg.seed, units_per_shard=1,
                      encoding="png")
@@ -444,7 +463,8 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     _refuse_other_build(out, spec)
     shared = share_cameras(loaded, units, cfg, out / CAMERA_DIR, producer.cache_dir, ex)
     man = build_dataset(out, units, produce_sfm, producer, spec, ex,
-                        extra_manifest={"seed_matcher": seed_info, "shared_cameras": shared})
+                        extra_manifest={"seed_matcher": seed_info, "shared_cameras": shared},
+                        prepare=prefetch_seed)
     man = record_intrinsics(out, man)
     if use_cache and not keep_cache:
         from endomix.labels.sfm.cache import remove
