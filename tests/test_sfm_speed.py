@@ -57,6 +57,22 @@ def test_batched_sift_matching_equals_opencv_bfmatcher(bladder_frames):
         np.testing.assert_array_equal(m0, m1)
 
 
+def test_batched_sift_matching_breaks_ties_like_bfmatcher():
+    """Repeated source descriptors tie for their target: the mutual check keeps the first, as OpenCV."""
+    from endomix.labels.sfm.matchers import SiftMatcher
+
+    rng = np.random.default_rng(0)
+    sm = SiftMatcher()
+    d1 = rng.integers(0, 256, (300, 128)).astype(np.float32)
+    d0 = np.clip(d1[rng.permutation(300)[:200]] + rng.integers(-3, 4, (200, 128)), 0, 255)
+    d0 = np.concatenate([d0, d0[:40]])[rng.permutation(240)].astype(np.float32)
+    m0, s0 = sm.match_descriptors(d0, d1)
+    m1, s1 = sm.match_descriptors_batched(d0, d1)
+    assert len(m0) == 200  # every target once, each duplicate pair resolved to one source
+    np.testing.assert_array_equal(m0, m1)
+    np.testing.assert_allclose(s0, s1, atol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def sim_graph(sim24):
     """The shared 24-frame 160 px simulated clip, its keyframe pair graph matched with batched SIFT."""

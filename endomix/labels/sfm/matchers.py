@@ -114,9 +114,11 @@ class SiftMatcher:
         OpenCV's SIFT descriptors hold integers 0..255 (128 of them, L2 norm about 512), so every
         dot product and squared distance is an integer below 2**24, exact in float32 whatever the
         summation order: the distances equal BFMatcher's, the result does not depend on the BLAS
-        or its thread count. Each direction is one BLAS product with the norms fused in (``addmm``)
-        and one row reduction (top-2 for the ratio test, argmax for the mutual check), with no
-        DMatch objects.
+        or its thread count. One BLAS product with the norms fused in gives
+        ``S = a.b - |b|^2/2``, which ranks the targets of each row like ``-|a - b|^2``; ``S - |a|^2/2``
+        ranks the sources of each column the same way (half-integers below 2**20: exact in
+        float32). Row maxima give the ratio test, column maxima the mutual check (the first best
+        source on ties, as BFMatcher), with no DMatch objects and no top-k.
         """
         import torch
 
@@ -125,20 +127,28 @@ class SiftMatcher:
         a = torch.from_numpy(np.ascontiguousarray(d0, np.float32))
         b = torch.from_numpy(np.ascontiguousarray(d1, np.float32))
         na, nb = (a * a).sum(1, keepdim=True), (b * b).sum(1, keepdim=True)
-        one_a, one_b = torch.ones_like(na), torch.ones_like(nb)
-        # [a, 1] . [b, -|b|^2/2] = a.b - |b|^2/2 ranks the targets of each row like -|a - b|^2
-        # (half-integers below 2**20: still exact in float32)
-        top, idx = torch.topk(torch.cat([a, one_a], 1) @ torch.cat([b, -0.5 * nb], 1).T, 2, dim=1)
+        s = (torch.cat([a, torch.ones_like(na)], 1) @ torch.cat([b, -0.5 * nb], 1).T).numpy()
         q = np.arange(len(d0), dtype=np.int64)
-        t = idx[:, 0].numpy().astype(np.int64)
-        d2 = na.numpy().astype(np.float64) - 2.0 * top.numpy().astype(np.float64)
+        t = s.argmax(axis=1)
+        best = s[q, t]
+        s[q, t] = -np.inf  # the second best of each row, then put the best back
+        second = s.max(axis=1)
+        s[q, t] = best
+        na = na.numpy()
+        d2 = na.astype(np.float64) - 2.0 * np.stack([best, second], axis=1).astype(np.float64)
         dist = np.sqrt(np.maximum(d2, 0.0))
         ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-12)
         keep = ratio < self.ratio
         if self.mutual:
-            # the reverse direction: the best source of each target, by a row reduction too
-            back = torch.cat([b, one_b], 1) @ torch.cat([a, -0.5 * na], 1).T
-            keep &= torch.argmax(back, dim=1).numpy().astype(np.int64)[t] == q
+            back = s - 0.5 * na  # ranks the sources of each target (column)
+            col_max = back.max(axis=0)
+            keep &= back[q, t] == col_max[t]
+            # a column whose maximum occurs twice: mutual only for its first best source
+            tied = np.flatnonzero((back == col_max).sum(axis=0) > 1)
+            if len(tied):
+                first = np.full(back.shape[1], -1, np.int64)
+                first[tied] = back[:, tied].argmax(axis=0)
+                keep &= (first[t] < 0) | (first[t] == q)
         return np.stack([q[keep], t[keep]], axis=1), (1.0 - ratio[keep]).astype(np.float32)
 
     def match(self, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> MatchResult:
