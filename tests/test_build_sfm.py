@@ -394,6 +394,16 @@ def test_affine_check_flags_points_with_a_wrong_depth():
     flagged = affine_outliers(xs, xt, k=10, px=2.0)
     assert len(bad) == 10 and set(np.flatnonzero(flagged)) == set(bad.tolist())
     assert not affine_outliers(xs[:8], xt[:8], k=10, px=2.0).any()  # too few labels to judge
+    # the closed-form constant term equals a least-squares fit per label (np.linalg.lstsq)
+    from scipy.spatial import cKDTree
+
+    warped = xt + rng.normal(0, 0.8, xt.shape)
+    _, nn = cKDTree(xs).query(xs, k=11)
+    pred = np.array([np.linalg.lstsq(np.c_[xs[nn[i, 1:]] - xs[i], np.ones(10)], warped[nn[i, 1:]], rcond=None)[0][2]
+                     for i in range(len(xs))])
+    err = np.linalg.norm(warped - pred, axis=1)
+    sure = np.abs(err - 1.5) > 1e-6  # labels on the threshold itself may go either way
+    np.testing.assert_array_equal(affine_outliers(xs, warped, k=10, px=1.5)[sure], (err > 1.5)[sure])
     with pytest.raises(InputError):
         SfmConfig(affine_check_k=2).validate()
 

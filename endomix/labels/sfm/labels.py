@@ -211,11 +211,19 @@ def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float) -> np.nda
     xt = np.asarray(xt, np.float64)
     _, nn = cKDTree(xs).query(xs, k=k + 1)
     nn = nn[:, 1:]  # drop the point itself (distance 0; duplicates only make the test stricter)
-    # Neighbour coordinates centred on the point: the prediction is the fitted constant term.
-    A = np.concatenate([xs[nn] - xs[:, None], np.ones((n, k, 1))], axis=2)
-    AtA = np.einsum("nki,nkj->nij", A, A) + 1e-6 * np.eye(3)  # ridge: collinear neighbours stay solvable
-    AtY = np.einsum("nki,nkj->nij", A, xt[nn])
-    pred = np.linalg.solve(AtA, AtY)[:, 2]
+    # Neighbour coordinates centred on the point, so the prediction is the fitted constant term:
+    # the normal equations [[Sxx, Sxy, Sx], [Sxy, Syy, Sy], [Sx, Sy, k]] (+ a ridge, so collinear
+    # neighbours stay solvable) solved for that term alone by its cofactors, all labels at once
+    # (a batched 3x3 solve per label was most of the labelling time).
+    dx, dy = xs[:, 0][nn] - xs[:, :1], xs[:, 1][nn] - xs[:, 1:]
+    ux, uy = xt[:, 0][nn], xt[:, 1][nn]
+    ridge = 1e-6
+    sxx, sxy, sx = (dx * dx).sum(1) + ridge, (dx * dy).sum(1), dx.sum(1)
+    syy, sy, s1 = (dy * dy).sum(1) + ridge, dy.sum(1), k + ridge
+    c0, c1, c2 = sxy * sy - sx * syy, sxy * sx - sxx * sy, sxx * syy - sxy * sxy
+    det = sxx * (syy * s1 - sy * sy) - sxy * (sxy * s1 - sx * sy) + sx * c0
+    pred = np.stack([c0 * (dx * u).sum(1) + c1 * (dy * u).sum(1) + c2 * u.sum(1) for u in (ux, uy)], axis=1)
+    pred /= det[:, None]
     return np.linalg.norm(xt - pred, axis=1) > px
 
 
