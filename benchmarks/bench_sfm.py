@@ -13,8 +13,10 @@ output).
 ``--recipes before,after`` instead times whole ``reconstruct_clip`` runs (the builder's per-clip
 work: load, matching, mapping, labelling) of named SIFT recipes one after the other on the same
 clip, each in its own process, and scores every label against the simulator's exact ground truth
-(the audit's ``pair_errors``): ``before`` is the original path (per-pair OpenCV BFMatcher, long
-gaps from every frame, incremental mapping with COLMAP's BA ratios), ``after`` today's defaults.
+(the audit's ``pair_errors``): ``before`` is the original path (per-pair OpenCV BFMatcher, pairs
+verified one at a time by pycolmap's shared-focal relative pose, incremental mapping with COLMAP's
+BA ratios, pairs labelled in one thread), ``after`` today's defaults. ``loadavg`` is the machine's
+1-minute load average (start and end of the run averaged).
 On a shared machine compare rows of one run only. ``--clip``/``--sim`` reuse an existing clip
 (e.g. one cut by ``endomix clip`` from the simulator's video) instead of simulating one.
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import resource
 import sys
 import tempfile
@@ -99,8 +102,9 @@ def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> N
 
 # Named SIFT recipes (SfmConfig overrides) for --recipes; "before" is the path before issue 11.
 RECIPES = {
-    "before": {"sift_matching": "opencv", "verify_threads": 1, "long_gap_step": 1, "mapper": "incremental",
-               "ba_global_frames_ratio": 1.1, "ba_global_points_ratio": 1.1},
+    "before": {"sift_matching": "opencv", "verify_threads": 1, "verify_model": "shared_focal", "label_threads": 1,
+               "long_gap_step": 1, "mapper": "incremental", "ba_global_frames_ratio": 1.1,
+               "ba_global_points_ratio": 1.1},
     "after": {},
     "after-global": {"mapper": "global"},
     "after-keyframes": {"long_gap_step": 3},
@@ -122,9 +126,11 @@ def _whole(clip_dir: str, sim_dir: str, recipe: str, q: mp.Queue, profile: bool 
 
         prof = cProfile.Profile()
         prof.enable()
+    load0 = os.getloadavg()[0]
     t, c = time.perf_counter(), time.process_time()
     res = reconstruct_clip(clip_dir, cfg, seed=0)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
+    loadavg = (load0 + os.getloadavg()[0]) / 2  # the machine's 1-minute load, start and end averaged
     if prof is not None:
         import io
         import pstats
@@ -134,7 +140,8 @@ def _whole(clip_dir: str, sim_dir: str, recipe: str, q: mp.Queue, profile: bool 
         pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(15)
         print(f"profile of {recipe}:\n{buf.getvalue()}", flush=True)
     # CPU seconds (all threads) are far less sensitive to other load than wall seconds
-    out = {"recipe": recipe, "wall_s": wall, "cpu_s": cpu, **{f"{k}_s": v for k, v in res.seconds.items()},
+    out = {"recipe": recipe, "wall_s": wall, "cpu_s": cpu, "loadavg": loadavg,
+           **{f"{k}_s": v for k, v in res.seconds.items()},
            "registered": int(len(res.model.frame_ids)), "points3D": int(len(res.model.points3D)),
            # peak of the build itself, before the scoring below loads the ground truth
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -198,12 +205,13 @@ def _recipes(args) -> None:
     if args.json:
         print(json.dumps(rows, indent=2))
         return
-    print(f"{'recipe':13} {'wall s':>7} {'cpu s':>7} {'load':>5} {'match':>6} {'map':>6} {'label':>6} "
+    print(f"{'recipe':13} {'wall s':>7} {'cpu s':>7} {'loadav':>6} {'load':>5} {'match':>6} {'map':>6} {'label':>6} "
           f"{'reg':>7} {'median':>7} "
           f"{'<=3px':>7} {'/pair':>6} {'g11-20':>7} {'peak MB':>8}")
     for r in rows:
         g = r["by_gap"].get("11-20", {})
-        print(f"{r['recipe']:13} {r['wall_s']:7.1f} {r['cpu_s']:7.1f} {r['load_s']:5.1f} {r['matching_s']:6.1f} "
+        print(f"{r['recipe']:13} {r['wall_s']:7.1f} {r['cpu_s']:7.1f} {r['loadavg']:6.1f} {r['load_s']:5.1f} "
+              f"{r['matching_s']:6.1f} "
               f"{r['mapping_s']:6.1f} "
               f"{r['labelling_s']:6.1f} {r['registered']:3d}/{r['frames']:<3d} {r['median_px']:7.3f} "
               f"{100 * r['within_3px']:6.2f}% {r['labels'] / max(r['pairs'], 1):6.0f} "

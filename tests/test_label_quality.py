@@ -36,6 +36,20 @@ def _model() -> SparseModel:
     )
 
 
+def test_point_quality_widest_angle_over_tracks_of_several_lengths():
+    """Tracks of 1, 2 and 3 observations: the angle is that of the widest pair of rays."""
+    m = _model()
+    m.points3D = np.array([[1.0, 0, 1.0], [0, 0, 10.0], [0, 0, 5.0], [2.0, 0, 1.0], [1.0, 0, 1.0]])
+    m.point_errors = np.zeros(5)
+    m.track_offsets = np.array([0, 3, 5, 6, 9, 11])
+    m.track_frames = np.array([0, 4, 9, 0, 4, 4, 0, 4, 9, 4, 9])
+    m.track_xy = np.zeros((11, 2), np.float32)
+    q = point_quality(m)
+    assert q["track_length"].tolist() == [3, 2, 1, 3, 2]
+    want = [90.0, np.degrees(np.arctan(0.1)), 0.0, np.degrees(np.arctan(2.0)), 45.0]
+    np.testing.assert_allclose(q["tri_angle_deg"], want, atol=1e-4)
+
+
 def test_point_quality_and_observation_flags():
     m = _model()
     q = point_quality(m)

@@ -106,7 +106,8 @@ def _label_errors(sim, model, mask, cfg) -> tuple[np.ndarray, int]:
 
 
 @pytest.mark.parametrize("mapping", [{"mapper": "global"},
-                                     {"ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4}])
+                                     {"ba_global_frames_ratio": 3.0, "ba_global_points_ratio": 3.0},
+                                     {"verify_model": "shared_focal"}])
 def test_fast_mapping_registers_and_labels_accurately(sim_graph, mapping):
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
 
@@ -122,8 +123,10 @@ def test_fast_mapping_registers_and_labels_accurately(sim_graph, mapping):
     assert np.percentile(e, 90) < 3.0, np.percentile(e, 90)
 
 
-def test_threaded_verification_gives_the_same_model(sim_graph):
+def test_threaded_verification_and_labelling_give_the_same_bytes(sim_graph):
+    from endomix.geometry import erode_mask
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
+    from endomix.labels.sfm.labels import label_model
 
     sim, frames, mask, cfg, graph = sim_graph
     cam = parse_camera("SIMPLE_RADIAL", 160, 160)
@@ -132,3 +135,12 @@ def test_threaded_verification_gives_the_same_model(sim_graph):
     np.testing.assert_array_equal(one.frame_ids, two.frame_ids)
     np.testing.assert_array_equal(one.cam_from_world, two.cam_from_world)
     np.testing.assert_array_equal(one.points3D, two.points3D)
+    m = erode_mask(mask, cfg.mask_erode_px)
+    a = label_model(one, m, replace(cfg, label_threads=1), seed=3)
+    b = label_model(one, m, replace(cfg, label_threads=2), seed=3)
+    assert len(a.pairs) > 100 and a.stats == b.stats
+    np.testing.assert_array_equal(a.pairs, b.pairs)
+    for ca, cb, qa, qb in zip(a.correspondences, b.correspondences, a.quality, b.quality, strict=True):
+        np.testing.assert_array_equal(ca, cb)
+        for k in qa:
+            np.testing.assert_array_equal(qa[k], qb[k])

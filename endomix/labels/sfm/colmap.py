@@ -423,9 +423,18 @@ def _two_view_geometries(graph: KeypointGraph, cam, tv_opts, cfg: SfmConfig):
     (pycolmap releases the GIL) give the same geometries as one; the database is written by the
     caller in pair order.
     """
+    import copy
     from concurrent.futures import ThreadPoolExecutor
 
     import pycolmap
+
+    # pycolmap 4 verifies a pair of one camera without a prior focal by a relative pose with a
+    # shared unknown focal (a 6-point solver, LO-RANSAC refinement); for another camera id it
+    # fits F and H, as COLMAP 3 did, at a fifth of the CPU. Both give the database one camera.
+    cam_b = cam
+    if cfg.verify_model == "fundamental" and not cam.has_prior_focal_length:
+        cam_b = copy.copy(cam)
+        cam_b.camera_id = cam.camera_id + 1
 
     def one(i: int):
         a, b = graph.pairs[i]
@@ -434,9 +443,9 @@ def _two_view_geometries(graph: KeypointGraph, cam, tv_opts, cfg: SfmConfig):
             return None, (a, b), m
         p0 = graph.keypoints[int(a)].astype(np.float64) + 0.5
         p1 = graph.keypoints[int(b)].astype(np.float64) + 0.5
-        # Without a prior focal this fits F and H only, so it does not depend on the focal
-        # guess and the retries can reuse these geometries.
-        return pycolmap.estimate_two_view_geometry(cam, p0, cam, p1, m, tv_opts), (a, b), m
+        # Without a prior focal neither model uses the focal guess, so the retries can reuse
+        # these geometries.
+        return pycolmap.estimate_two_view_geometry(cam, p0, cam_b, p1, m, tv_opts), (a, b), m
 
     todo = [i for i, m in enumerate(graph.matches) if len(m)]
     with ThreadPoolExecutor(max(1, cfg.verify_threads)) as ex:

@@ -74,6 +74,10 @@ class SfmConfig:
     verify_max_error_px: float = 3.0      # two-view geometric verification RANSAC threshold
     verify_min_inliers: int = 15
     verify_threads: int = 2               # pairs verified in this many threads (same result as 1)
+    # fundamental: a self-calibrated camera's pairs are verified by F (and H), as COLMAP 3 did;
+    # shared_focal: pycolmap 4's relative pose with one shared unknown focal (6-point solver),
+    # about 5x the CPU for the same registered frames and label accuracy (docs/sfm.md "Speed")
+    verify_model: Literal["fundamental", "shared_focal"] = "fundamental"
     min_num_matches: int = 15
     init_min_tri_angle: float = 4.0       # COLMAP default 16: forward motion has small baselines
     init_max_forward_motion: float = 0.999  # default 0.95 rejects the forward-moving initial pairs
@@ -87,8 +91,8 @@ class SfmConfig:
     mapper: Literal["incremental", "global"] = "incremental"
     # incremental mapper: global BA when the model has grown by these ratios (COLMAP: 1.1, 1.1, 5);
     # each new frame's local BA keeps the model accurate in between (docs/sfm.md "Speed")
-    ba_global_frames_ratio: float = 1.4
-    ba_global_points_ratio: float = 1.4
+    ba_global_frames_ratio: float = 3.0
+    ba_global_points_ratio: float = 3.0
     ba_global_max_refinements: int = 5
     # Retry: when the largest model registers fewer than ceil(ratio * frames), map again from each
     # of these initial focal factors (same database and seed) and keep the model with the most
@@ -116,6 +120,7 @@ class SfmConfig:
     affine_check_k: int = 10
     affine_check_px: float = 1.5
     min_corr_per_pair: int = 50
+    label_threads: int = 2                # pairs labelled in this many threads (same labels as 1)
     max_corr_per_pair: int = 0            # 0 = keep all
     # intrinsics you can trust (docs/sfm.md, "Intrinsics"): a self-calibrated camera whose focal
     # leaves this field of view (degrees, across the FOV mask's width), or whose aspect, principal
@@ -139,9 +144,11 @@ class SfmConfig:
             raise InputError("lightglue_max_keypoints and auto_cpu_max_keypoints must be >= 8")
         if self.sift_matching not in ("batched", "opencv"):
             raise InputError(f"sift_matching must be batched or opencv, got {self.sift_matching!r}")
-        if self.sift_threads < 1 or self.verify_threads < 1:
-            raise InputError(f"sift_threads and verify_threads must be >= 1, got {self.sift_threads}, "
-                             f"{self.verify_threads}")
+        if self.sift_threads < 1 or self.verify_threads < 1 or self.label_threads < 1:
+            raise InputError(f"sift_threads, verify_threads and label_threads must be >= 1, got "
+                             f"{self.sift_threads}, {self.verify_threads}, {self.label_threads}")
+        if self.verify_model not in ("fundamental", "shared_focal"):
+            raise InputError(f"verify_model must be fundamental or shared_focal, got {self.verify_model!r}")
         if self.max_gap < 1:
             raise InputError(f"max_gap must be >= 1, got {self.max_gap}")
         if self.mapper not in ("incremental", "global"):

@@ -120,15 +120,23 @@ def point_quality(model: SparseModel) -> dict[str, np.ndarray]:
     o = model.track_offsets
     # Elementwise products, not BLAS (u @ u.T): its rounding depends on the thread count, and the
     # angle of two nearly parallel rays (arccos near 1) would change bytes between executors. The
-    # widest pair's angle is taken with atan2(|u x v|, u . v), exact for small angles too.
-    for p in range(n):
-        u = rays[o[p]:o[p + 1]]
-        if len(u) > 1:
-            dots = (u[:, None, :] * u[None, :, :]).sum(axis=2)
-            i, j = np.unravel_index(int(np.argmin(dots)), dots.shape)
-            ang[p] = np.degrees(np.arctan2(np.linalg.norm(np.cross(u[i], u[j])), dots[i, j]))
+    # widest pair's angle is taken with atan2(|u x v|, u . v), exact for small angles too. Tracks
+    # of one length are done together (the same arithmetic, point by point).
+    for length in np.unique(tl[tl > 1]):
+        every = np.flatnonzero(tl == length)
+        for pts in np.array_split(every, -(-len(every) * length * length // 2**20)):  # <= 1 M products
+            ang[pts] = _widest_angles(rays, o[pts], int(length))
     return {"track_length": tl, "tri_angle_deg": ang.astype(np.float32),
             "point_error_px": np.asarray(model.point_errors, np.float32)}
+
+
+def _widest_angles(rays: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+    """The widest angle (degrees) between the ``length`` rays of each track starting at ``starts``."""
+    u = rays[starts[:, None] + np.arange(length)]  # (points, length, 3)
+    dots = (u[:, :, None, :] * u[:, None, :, :]).sum(axis=3).reshape(len(starts), -1)
+    i, j = np.divmod(np.argmin(dots, axis=1), length)
+    r = np.arange(len(starts))
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(u[r, i], u[r, j]), axis=1), dots[r, i * length + j]))
 
 
 def observed_in(model: SparseModel, point_ids: np.ndarray, frame_id: int) -> np.ndarray:
@@ -227,33 +235,50 @@ def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float) -> np.nda
     return np.linalg.norm(xt - pred, axis=1) > px
 
 
+def _pair_labels(va: FrameView, vb: FrameView, cfg: SfmConfig, seed: int) -> tuple[np.ndarray, int, int, int]:
+    """Point ids labelled in one pair (checks 2-5 of the module docstring), with the candidates,
+    RANSAC inliers and affine drops counted."""
+    vis = va.visible & vb.visible if cfg.require_target_visibility else va.visible
+    ids = np.flatnonzero(vis & va.usable & vb.usable)
+    n_cand = len(ids)
+    ids = ids[ransac_inliers(va.xy_pin[ids], vb.xy_pin[ids], cfg.ransac_px, cfg.ransac_confidence, seed)]
+    n_inl = len(ids)
+    n_aff = 0
+    if cfg.affine_check_k:
+        bad = affine_outliers(va.xy[ids], vb.xy[ids], cfg.affine_check_k, cfg.affine_check_px)
+        n_aff = int(bad.sum())
+        ids = ids[~bad]
+    return ids, n_cand, n_inl, n_aff
+
+
 def label_model(model: SparseModel, mask: np.ndarray, cfg: SfmConfig, seed: int,
                 rng: np.random.Generator | None = None) -> LabelResult:
-    """Labels for every registered pair up to ``cfg.max_gap`` apart (see the module docstring)."""
-    views = [frame_view(model, i, mask, cfg) for i in range(len(model.frame_ids))]
+    """Labels for every registered pair up to ``cfg.max_gap`` apart (see the module docstring).
+
+    Pairs are labelled in ``cfg.label_threads`` threads: each pair's checks depend on that pair
+    alone (its RANSAC seeded with ``seed + pair index``; OpenCV's RNG is per thread) and the
+    results are gathered in pair order, so the labels are the same bytes as in one thread.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     cand_pairs = label_pairs(model.frame_ids, cfg.max_gap)
     pairs, corrs, pids = [], [], []
     n_cand = n_inl = n_aff = dropped = 0
-    for p, (a, b) in enumerate(cand_pairs):
-        va, vb = views[a], views[b]
-        vis = va.visible & vb.visible if cfg.require_target_visibility else va.visible
-        ids = np.flatnonzero(vis & va.usable & vb.usable)
-        n_cand += len(ids)
-        inl = ransac_inliers(va.xy_pin[ids], vb.xy_pin[ids], cfg.ransac_px, cfg.ransac_confidence, seed + p)
-        ids = ids[inl]
-        n_inl += len(ids)
-        if cfg.affine_check_k:
-            bad = affine_outliers(va.xy[ids], vb.xy[ids], cfg.affine_check_k, cfg.affine_check_px)
-            n_aff += int(bad.sum())
-            ids = ids[~bad]
-        if len(ids) < cfg.min_corr_per_pair:
-            dropped += 1
-            continue
-        if cfg.max_corr_per_pair and len(ids) > cfg.max_corr_per_pair and rng is not None:
-            ids = np.sort(rng.choice(ids, cfg.max_corr_per_pair, replace=False))
-        corrs.append(np.concatenate([va.xy[ids], vb.xy[ids]], axis=1).astype(np.float32))
-        pairs.append((a, b))
-        pids.append(ids)
+    with ThreadPoolExecutor(max(1, cfg.label_threads)) as ex:
+        views = list(ex.map(lambda i: frame_view(model, i, mask, cfg), range(len(model.frame_ids))))
+        found = ex.map(lambda p: _pair_labels(views[cand_pairs[p, 0]], views[cand_pairs[p, 1]], cfg, seed + p),
+                       range(len(cand_pairs)))
+        for (a, b), (ids, nc, ni, na) in zip(cand_pairs, found, strict=True):
+            va, vb = views[a], views[b]
+            n_cand, n_inl, n_aff = n_cand + nc, n_inl + ni, n_aff + na
+            if len(ids) < cfg.min_corr_per_pair:
+                dropped += 1
+                continue
+            if cfg.max_corr_per_pair and len(ids) > cfg.max_corr_per_pair and rng is not None:
+                ids = np.sort(rng.choice(ids, cfg.max_corr_per_pair, replace=False))
+            corrs.append(np.concatenate([va.xy[ids], vb.xy[ids]], axis=1).astype(np.float32))
+            pairs.append((a, b))
+            pids.append(ids)
     pq = point_quality(model)
     index = track_index(model)
     quality = []
