@@ -57,6 +57,22 @@ def test_batched_sift_matching_equals_opencv_bfmatcher(bladder_frames):
         np.testing.assert_array_equal(m0, m1)
 
 
+def test_batched_sift_matching_breaks_ties_like_bfmatcher():
+    """Repeated source descriptors tie for their target: the mutual check keeps the first, as OpenCV."""
+    from endomix.labels.sfm.matchers import SiftMatcher
+
+    rng = np.random.default_rng(0)
+    sm = SiftMatcher()
+    d1 = rng.integers(0, 256, (300, 128)).astype(np.float32)
+    d0 = np.clip(d1[rng.permutation(300)[:200]] + rng.integers(-3, 4, (200, 128)), 0, 255)
+    d0 = np.concatenate([d0, d0[:40]])[rng.permutation(240)].astype(np.float32)
+    m0, s0 = sm.match_descriptors(d0, d1)
+    m1, s1 = sm.match_descriptors_batched(d0, d1)
+    assert len(m0) == 200  # every target once, each duplicate pair resolved to one source
+    np.testing.assert_array_equal(m0, m1)
+    np.testing.assert_allclose(s0, s1, atol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def sim_graph(sim24):
     """The shared 24-frame 160 px simulated clip, its keyframe pair graph matched with batched SIFT."""
@@ -90,7 +106,8 @@ def _label_errors(sim, model, mask, cfg) -> tuple[np.ndarray, int]:
 
 
 @pytest.mark.parametrize("mapping", [{"mapper": "global"},
-                                     {"ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4}])
+                                     {"ba_global_frames_ratio": 3.0, "ba_global_points_ratio": 3.0},
+                                     {"verify_model": "shared_focal"}])
 def test_fast_mapping_registers_and_labels_accurately(sim_graph, mapping):
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
 
@@ -106,8 +123,10 @@ def test_fast_mapping_registers_and_labels_accurately(sim_graph, mapping):
     assert np.percentile(e, 90) < 3.0, np.percentile(e, 90)
 
 
-def test_threaded_verification_gives_the_same_model(sim_graph):
+def test_threaded_verification_and_labelling_give_the_same_bytes(sim_graph):
+    from endomix.geometry import erode_mask
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
+    from endomix.labels.sfm.labels import label_model
 
     sim, frames, mask, cfg, graph = sim_graph
     cam = parse_camera("SIMPLE_RADIAL", 160, 160)
@@ -116,3 +135,12 @@ def test_threaded_verification_gives_the_same_model(sim_graph):
     np.testing.assert_array_equal(one.frame_ids, two.frame_ids)
     np.testing.assert_array_equal(one.cam_from_world, two.cam_from_world)
     np.testing.assert_array_equal(one.points3D, two.points3D)
+    m = erode_mask(mask, cfg.mask_erode_px)
+    a = label_model(one, m, replace(cfg, label_threads=1), seed=3)
+    b = label_model(one, m, replace(cfg, label_threads=2), seed=3)
+    assert len(a.pairs) > 100 and a.stats == b.stats
+    np.testing.assert_array_equal(a.pairs, b.pairs)
+    for ca, cb, qa, qb in zip(a.correspondences, b.correspondences, a.quality, b.quality, strict=True):
+        np.testing.assert_array_equal(ca, cb)
+        for k in qa:
+            np.testing.assert_array_equal(qa[k], qb[k])
