@@ -57,9 +57,15 @@ class AugmentConfig:
     p_elastic: float = 0.3
     elastic_alpha: float = 6.0  # largest displacement, pixels at the model resolution
     elastic_cells: int = 4  # control-grid cells per side: fewer = smoother
+    # A random similarity warp of the target image (labels moved exactly). Off by default (the
+    # paper has none); it removes the "nothing moved" shortcut of video pairs (docs/training.md).
+    p_warp: float = 0.0
+    warp_rotation_deg: float = 0.0  # rotation U(-r, r) about the image centre (0: rotation cost steps)
+    warp_scale: float = 1.25  # scale log-uniform in [1/s, s]
+    warp_shift: float = 0.15  # translation U(-f, f) * size in x and y
 
     def validate(self) -> None:
-        for name in ("p_brightness", "p_contrast", "p_motion_blur", "p_noise", "p_elastic"):
+        for name in ("p_brightness", "p_contrast", "p_motion_blur", "p_noise", "p_elastic", "p_warp"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise InputError(f"config key 'data.augment.{name}' must be in [0, 1], got {v}")
@@ -69,6 +75,9 @@ class AugmentConfig:
             raise InputError(
                 "config keys 'data.augment.elastic_cells' >= 1 and 'elastic_alpha' >= 0 are needed"
             )
+        if not (0 <= self.warp_rotation_deg <= 180 and self.warp_scale >= 1 and 0 <= self.warp_shift < 0.5):
+            raise InputError("config keys 'data.augment.warp_rotation_deg' in [0, 180], 'warp_scale' >= 1 and "
+                             "'warp_shift' in [0, 0.5) are needed")
 
 
 @dataclass(frozen=True)
@@ -209,6 +218,41 @@ def apply_elastic(
     ).astype(bool)
     new_pts, ok = invert_backward_map(U, points)
     return img, m, new_pts, ok
+
+
+def random_similarity(rng: np.random.Generator, size: int, rotation_deg: float, scale: float,
+                      shift: float) -> np.ndarray:
+    """A 3x3 similarity (old target pixel -> new pixel, integer centres) about the image centre.
+
+    Rotation ``U(-r, r)`` degrees, scale log-uniform in ``[1/s, s]``, translation ``U(-f, f) * size``;
+    all four numbers are drawn whatever the settings, so the stream does not depend on them.
+    """
+    u = rng.uniform(-1.0, 1.0, size=4)
+    a = np.deg2rad(rotation_deg) * u[0]
+    k = float(np.exp(np.log(scale) * u[1]))
+    c = (size - 1) / 2.0
+    t = shift * size * u[2:]
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) * k
+    H = np.eye(3)
+    H[:2, :2] = R
+    H[:2, 2] = c + t - R @ np.array([c, c])
+    return H
+
+
+def apply_warp(
+    image: np.ndarray, mask: np.ndarray, points: np.ndarray, H: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Warp an image (linear), its mask (nearest) and points on it by the homography ``H`` (old -> new).
+
+    OpenCV's ``warpPerspective`` puts pixel centres at integers, as we do, so ``new(H p) = old(p)``;
+    pixels that come from outside the old image are black and outside the mask.
+    """
+    h, w = image.shape[:2]
+    img = cv2.warpPerspective(image, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    m = cv2.warpPerspective(mask.astype(np.uint8), H, (w, h), flags=cv2.INTER_NEAREST,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+    p = np.c_[np.asarray(points, np.float64).reshape(-1, 2), np.ones(len(points))] @ H.T
+    return img, m, p[:, :2] / p[:, 2:]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -407,18 +451,24 @@ class PairDataset(Dataset):
     def make_item(self, sample: Any, rng: np.random.Generator, index: int, domain: int) -> dict[str, Any]:
         """Resize, augment and sample correspondences of one :class:`PairSample`."""
         s = self.size
+        # A child stream for the warp: spawning does not advance ``rng``, so the other draws are the
+        # same with and without it.
+        warp_rng = rng.spawn(1)[0]
         img_s, mask_s, sxs, sys_ = resize_pair_arrays(sample.image_s, sample.mask_s, s)
         img_t, mask_t, sxt, syt = resize_pair_arrays(sample.image_t, sample.mask_t, s)
         corr = np.asarray(sample.corr, dtype=np.float64).reshape(-1, 4)
         corr = corr[quality_keep(getattr(sample, "quality", None), len(corr), self.label_filter)]
         ps = scale_points(corr[:, :2], sxs, sys_)
         pt = scale_points(corr[:, 2:], sxt, syt)
+        aug = self.augment
+        if aug is not None and aug.p_warp > 0 and warp_rng.uniform() < aug.p_warp:
+            H = random_similarity(warp_rng, s, aug.warp_rotation_deg, aug.warp_scale, aug.warp_shift)
+            img_t, mask_t, pt = apply_warp(img_t, mask_t, pt, H)
         keep = _inside(ps, mask_s) & _inside(pt, mask_t)
         ps, pt = ps[keep], pt[keep]
         # A few times K candidates are enough: they cover what elastic or mask checks may drop.
         order = rng.permutation(len(ps))[: 8 * self.k]
         ps, pt = ps[order], pt[order]
-        aug = self.augment
         u_el = rng.uniform()
         el_rng = np.random.default_rng(rng.integers(0, 2**63))
         if aug is not None and u_el < aug.p_elastic and aug.elastic_alpha > 0:

@@ -3,6 +3,7 @@ the source-sequence split and the domain-balanced sampler."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
@@ -12,8 +13,9 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
-from endomix.geometry import scale_points
+from endomix.geometry import bilinear_sample, scale_points
 from endomix.labels.synthetic import SyntheticConfig, apply_h, build_synthetic
 from endomix.shards import ShardDataset
 from endomix.shards.builder import BuildSpec, build_dataset
@@ -24,9 +26,11 @@ from matcher.data import (
     PairDataset,
     ShardedSequentialSampler,
     apply_elastic,
+    apply_warp,
     elastic_field,
     invert_backward_map,
     photometric,
+    random_similarity,
     split_by_source,
 )
 
@@ -103,6 +107,42 @@ def test_items_are_deterministic_per_seed_epoch_and_draw(synth):
     loader = DataLoader(ds, batch_sampler=[[(2, 0), (3, 0)]], num_workers=2)
     batch = next(iter(loader))
     assert torch.equal(batch["image_t"][0], a["image_t"]) and batch["domain_name"] == ["synthetic"] * 2
+
+
+def test_target_warp_moves_labels_with_the_image(synth):
+    rng = np.random.default_rng(0)
+    H = random_similarity(rng, 128, rotation_deg=180.0, scale=1.25, shift=0.15)
+    A = H[:2, :2]
+    k = float(np.sqrt(np.linalg.det(A)))
+    assert 1 / 1.25 - 1e-9 <= k <= 1.25 + 1e-9 and np.allclose(A.T @ A, k * k * np.eye(2))  # a similarity
+    centre = np.array([63.5, 63.5])
+    assert np.all(np.abs(A @ centre + H[:2, 2] - centre) <= 0.15 * 128 + 1e-9)
+    # A smooth image: the warped image at the moved points holds the old image's value at the old points.
+    yy, xx = np.mgrid[0:128, 0:128].astype(np.float32)
+    img = np.stack([np.sin(xx / 9.0) * np.cos(yy / 7.0)] * 3, -1) * 100 + 128
+    pts = rng.uniform(20, 107, (300, 2))
+    new_img, new_mask, new_pts = apply_warp(img, np.ones((128, 128), bool), pts, H)
+    ok = (new_pts >= 1).all(1) & (new_pts <= 126).all(1)
+    assert ok.sum() > 100
+    got = bilinear_sample(new_img[..., 0], new_pts[ok])
+    want = bilinear_sample(img[..., 0], pts[ok])
+    assert np.abs(got - want).max() < 1.0  # bilinear resampling of a smooth field (range 200)
+    assert not new_mask[0, 0] or not new_mask[0, -1] or not new_mask[-1, 0] or not new_mask[-1, -1]
+    with pytest.raises(InputError, match="warp_scale"):
+        AugmentConfig(warp_scale=0.5).validate()
+    # In a dataset: the warp moves the target only, from a child stream, so with p_warp = 0 the
+    # items are those of a config without it, and the source side never changes.
+    base = PairDataset(ShardDataset(synth), 128, 10, NO_AUG, seed=0)
+    off = PairDataset(ShardDataset(synth), 128, 10, dataclasses.replace(NO_AUG, p_warp=0.0), seed=0)
+    warped = PairDataset(ShardDataset(synth), 128, 10, dataclasses.replace(NO_AUG, p_warp=1.0), seed=0)
+    a, b, c = base[(1, 0)], off[(1, 0)], warped[(1, 0)]
+    assert all(torch.equal(a[key], b[key]) for key in ("image_t", "pts_s", "pts_t"))
+    assert torch.equal(a["image_s"], c["image_s"]) and not torch.equal(a["image_t"], c["image_t"])
+    v = c["valid"].numpy()
+    # Each kept label still points at the same texture: the source and warped target agree.
+    src = bilinear_sample(c["image_s"][1].numpy(), c["pts_s"].numpy()[v])
+    tgt = bilinear_sample(c["image_t"][1].numpy(), c["pts_t"].numpy()[v])
+    assert np.median(np.abs(src - tgt)) < 0.05
 
 
 def test_pairs_with_few_correspondences_are_padded(tmp_path):
