@@ -137,6 +137,12 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     model = reconstruct(graph, np.arange(len(frames)), w, h, camera, cfg, seed, export_dir, frames)
     need = max(cfg.min_registered, int(np.ceil(cfg.min_registered_ratio * len(frames))))
     model, intrinsics = trust_intrinsics(model, graph, camera, prior, cfg, seed, need, export_dir, frames)
+    refinement = None
+    if cfg.refine_tracks:
+        from endomix.labels.sfm.refine import refine_model
+
+        fixed = camera.fixed or intrinsics["status"] == "fixed_at_prior"
+        model, refinement = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg, fixed, export_dir)
     t3 = time.perf_counter()
     n_reg = len(model.frame_ids)
     if n_reg < need:
@@ -163,6 +169,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "sfm_pairs": int(len(pairs)),
         "seed_matches": graph.num_matches,
         "intrinsics": intrinsics,
+        **({"track_refinement": refinement} if refinement is not None else {}),
         **labels.stats,
     }
     provenance = {

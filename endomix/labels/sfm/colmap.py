@@ -477,6 +477,97 @@ def load_model(model_dir: str | Path, width: int, height: int) -> SparseModel:
     return _to_numpy(rec, id_to_frame, width, height, num_models=1)
 
 
+def _from_numpy(model: SparseModel, track_xy: np.ndarray, keep: np.ndarray):
+    """A pycolmap.Reconstruction of ``model`` with the observations ``track_xy`` (our convention) where
+    ``keep``: one camera, one trivial frame per registered image (image id = index + 1), one 3D point per
+    track with at least 2 kept observations."""
+    import pycolmap
+
+    cam = pycolmap.Camera.create_from_model_name(1, model.camera_model, float(model.K[0, 0]), model.width,
+                                                 model.height)
+    cam.params = np.asarray(model.camera_params, np.float64)
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(cam)
+    fi = np.searchsorted(model.frame_ids, model.track_frames)
+    # every observation is a 2D point of its image (kept or not), numbered in track order
+    order = np.lexsort((np.arange(len(fi)), fi))
+    slot = np.empty(len(fi), np.int64)
+    starts = np.searchsorted(fi[order], np.arange(len(model.frame_ids)))
+    slot[order] = np.arange(len(fi)) - starts[fi[order]]
+    xy = np.asarray(track_xy, np.float64) + 0.5  # our convention -> COLMAP's
+    for i, fid in enumerate(model.frame_ids):
+        sel = order[fi[order] == i]
+        img = pycolmap.Image(name=f"{int(fid):06d}.png", keypoints=xy[sel].reshape(-1, 2), camera_id=1,
+                             image_id=i + 1)
+        T = model.cam_from_world[i]
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
+    o = model.track_offsets
+    for p in range(len(model.points3D)):
+        els = [j for j in range(o[p], o[p + 1]) if keep[j]]
+        if len(els) < 2:
+            continue
+        track = pycolmap.Track()
+        for j in els:
+            track.add_element(int(fi[j]) + 1, int(slot[j]))
+        rec.add_point3D(model.points3D[p], track)
+    return rec
+
+
+def reprojection_residuals(model: SparseModel) -> np.ndarray:
+    """(L,) distance in px between each observation and its point's projection through the camera."""
+    fi = np.searchsorted(model.frame_ids, model.track_frames)
+    tp = model.track_point
+    out = np.full(len(fi), np.inf)
+    for i in np.unique(fi):
+        sel = np.flatnonzero(fi == i)
+        T = model.cam_from_world[i]
+        xy, z = project(model.points3D[tp[sel]] @ T[:3, :3].T + T[:3, 3], model.camera_model, model.K, model.dist)
+        d = np.linalg.norm(xy - model.track_xy[sel], axis=1)
+        out[sel] = np.where((z > 0) & np.isfinite(d), d, np.inf)
+    return out
+
+
+def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bool,
+                  max_reproj_error: float, keep: np.ndarray | None = None, iterations: int = 50,
+                  export_dir: str | Path | None = None) -> SparseModel:
+    """Bundle adjustment of ``model`` with its observations replaced by ``track_xy`` (our convention,
+    aligned with ``model.track_xy``; only those where ``keep``): poses, points and (unless
+    ``fixed_intrinsics``) the focal length and distortion are refined, single-threaded (deterministic).
+    Observations reprojecting beyond ``max_reproj_error`` px afterwards are removed, points left with
+    fewer than 2 observations too, and the rest adjusted once more. Returns the adjusted model (same
+    frames; points renumbered); with ``export_dir`` its cameras.bin, images.bin and points3D.bin
+    replace those there."""
+    import pycolmap
+
+    _set_colmap_logging()
+    keep = np.ones(len(track_xy), bool) if keep is None else np.asarray(keep, bool)
+    rec = _from_numpy(model, track_xy, keep)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    opts.refine_focal_length = not fixed_intrinsics
+    opts.refine_extra_params = not fixed_intrinsics
+    opts.refine_principal_point = False
+    opts.ceres.solver_options.num_threads = 1
+    opts.ceres.solver_options.max_num_iterations = int(iterations)  # COLMAP's global BA: 50
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    id_to_frame = {i + 1: int(f) for i, f in enumerate(model.frame_ids)}
+    pycolmap.bundle_adjustment(rec, opts)
+    # drop the observations the adjusted model does not explain (COLMAP's filter), adjust again
+    mid = _to_numpy(rec, id_to_frame, model.width, model.height, num_models=model.num_models)
+    keep = reprojection_residuals(mid) <= max_reproj_error
+    log.debug("bundle adjustment: %d of %d observations beyond %.2f px removed", int((~keep).sum()), len(keep),
+              max_reproj_error)
+    rec = _from_numpy(mid, mid.track_xy, keep)
+    pycolmap.bundle_adjustment(rec, opts)
+    rec.update_point_3d_errors()
+    if export_dir is not None:
+        rec.write(str(export_dir))
+    out = _to_numpy(rec, id_to_frame, model.width, model.height, num_models=model.num_models)
+    out.init_focal_factor = model.init_focal_factor
+    out.mapping_attempts = model.mapping_attempts
+    return out
+
+
 def _to_numpy(rec, id_to_frame: dict[int, int], width: int, height: int, num_models: int) -> SparseModel:
     cam = next(iter(rec.cameras.values()))
     K = np.asarray(cam.calibration_matrix(), np.float64).copy()

@@ -99,6 +99,13 @@ class SfmConfig:
     min_registered: int = 3
     min_registered_ratio: float = 0.5
     export_colmap: bool = True            # also write DATASET/colmap/<clip_id>/*.bin
+    # track refinement after mapping (refine.py; docs/sfm.md "Long gaps"): every observation of a
+    # track aligned (affine ECC) to the track's middle observation, then bundle adjustment again
+    refine_tracks: bool = True
+    refine_patch_px: int = 17             # odd side of the reference patch at 384 px (scaled to the clip, >= 11)
+    refine_max_shift_px: float = 3.0      # an alignment moving an observation further is not trusted
+    refine_min_ncc: float = 0.8           # ... nor one ending below this correlation
+    refine_ba_max_error_px: float = 1.0   # observations reprojecting beyond this after the BA are removed
     # labels
     # a point is visible in frame s if observed within s +- this; 10 (not 3) roughly doubles the labels
     # at gaps 10-20 at the same per-gap accuracy once affine_check_px is 1.5 (docs/sfm.md, "Density")
@@ -171,6 +178,11 @@ class SfmConfig:
             raise InputError(f"retry_focal_factors must be at most 4 values > 0, got {self.retry_focal_factors}")
         if self.init_focal_factor <= 0:
             raise InputError(f"init_focal_factor must be > 0, got {self.init_focal_factor}")
+        if self.refine_patch_px < 5 or self.refine_patch_px % 2 == 0:
+            raise InputError(f"refine_patch_px must be odd and >= 5 (the patch side at 384 px), got "
+                             f"{self.refine_patch_px}")
+        if self.refine_max_shift_px <= 0 or self.refine_ba_max_error_px <= 0 or not -1 <= self.refine_min_ncc <= 1:
+            raise InputError("refine_max_shift_px and refine_ba_max_error_px must be > 0, refine_min_ncc in [-1, 1]")
         if self.min_registered < 2:
             raise InputError(f"min_registered must be >= 2, got {self.min_registered}")
         from endomix.labels.sfm.intrinsics import parse_fov_range
