@@ -80,11 +80,11 @@ def _transfer_errors(sim, model, xy, gap: int) -> np.ndarray:
     return np.asarray(out)
 
 
-def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24):
+def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24, tmp_path):
     """24-frame 160 px simulated colon: after refinement the observations of a track agree with the
     ground truth's transfer far better, and the labels' error against the ground truth drops."""
     from endomix.geometry import erode_mask
-    from endomix.labels.sfm.colmap import parse_camera, reconstruct
+    from endomix.labels.sfm.colmap import load_model, parse_camera, reconstruct
     from endomix.labels.sfm.matchers import make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
     from endomix.labels.sfm.refine import refine_model
@@ -97,7 +97,11 @@ def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24):
     graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
                        cfg.mask_erode_px)
     model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160), cfg, 0)
-    refined, stats = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg, False)
+    refined, stats = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg, False, tmp_path)
+    # the export is the adjusted model (what re-labelling from DATASET/colmap/<clip> reads)
+    back = load_model(tmp_path, 160, 160)
+    np.testing.assert_allclose(back.points3D, refined.points3D)
+    np.testing.assert_allclose(back.track_xy, refined.track_xy, atol=1e-4)
     assert stats["refined"] > 0.7 * (stats["observations"] - stats["references"]), stats
     assert len(refined.frame_ids) == len(model.frame_ids)
     assert refined.mean_reprojection_error < 0.8 * model.mean_reprojection_error, stats

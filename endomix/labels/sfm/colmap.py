@@ -529,14 +529,14 @@ def reprojection_residuals(model: SparseModel) -> np.ndarray:
 
 def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bool,
                   max_reproj_error: float, keep: np.ndarray | None = None, iterations: int = 50,
-                  export_dir: str | Path | None = None) -> SparseModel:
+                  export_dir: str | Path | None = None, frames: list[np.ndarray] | None = None) -> SparseModel:
     """Bundle adjustment of ``model`` with its observations replaced by ``track_xy`` (our convention,
     aligned with ``model.track_xy``; only those where ``keep``): poses, points and (unless
     ``fixed_intrinsics``) the focal length and distortion are refined, single-threaded (deterministic).
     Observations reprojecting beyond ``max_reproj_error`` px afterwards are removed, points left with
     fewer than 2 observations too, and the rest adjusted once more. Returns the adjusted model (same
     frames; points renumbered); with ``export_dir`` its cameras.bin, images.bin and points3D.bin
-    replace those there."""
+    replace those there (point colours from ``frames``, indexed by clip frame index, when given)."""
     import pycolmap
 
     _set_colmap_logging()
@@ -561,6 +561,8 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     pycolmap.bundle_adjustment(rec, opts)
     rec.update_point_3d_errors()
     if export_dir is not None:
+        if frames is not None:
+            _colour_points(rec, {iid: frames[f] for iid, f in id_to_frame.items()})
         rec.write(str(export_dir))
     out = _to_numpy(rec, id_to_frame, model.width, model.height, num_models=model.num_models)
     out.init_focal_factor = model.init_focal_factor

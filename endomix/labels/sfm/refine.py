@@ -216,7 +216,7 @@ def refine_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray,
                        max_shift_px=cfg.refine_max_shift_px, min_ncc=cfg.refine_min_ncc)
     res = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, s)
     out = colmap.bundle_adjust(model, res.xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
-                               export_dir=export_dir)
+                               export_dir=export_dir, frames=frames)
     stats = {**res.stats, "points_before": int(len(model.points3D)), "points_after": int(len(out.points3D)),
              "reprojection_error_before": float(model.mean_reprojection_error),
              "reprojection_error_after": float(out.mean_reprojection_error)}
