@@ -527,6 +527,19 @@ def reprojection_residuals(model: SparseModel) -> np.ndarray:
     return out
 
 
+def _adjust(rec, opts) -> None:
+    """Global bundle adjustment of every registered image, gauge fixed by two cameras: what
+    ``pycolmap.bundle_adjustment`` does (same bytes, tested on the simulator), without its INFO
+    lines, which that wrapper writes whatever the log level."""
+    import pycolmap
+
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for iid in sorted(rec.reg_image_ids()):
+        cfg.add_image(iid)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+
+
 def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bool,
                   max_reproj_error: float, keep: np.ndarray | None = None, iterations: int = 50,
                   export_dir: str | Path | None = None, frames: list[np.ndarray] | None = None) -> SparseModel:
@@ -551,14 +564,14 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     opts.ceres.solver_options.max_num_iterations = int(iterations)  # COLMAP's global BA: 50
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     id_to_frame = {i + 1: int(f) for i, f in enumerate(model.frame_ids)}
-    pycolmap.bundle_adjustment(rec, opts)
+    _adjust(rec, opts)
     # drop the observations the adjusted model does not explain (COLMAP's filter), adjust again
     mid = _to_numpy(rec, id_to_frame, model.width, model.height, num_models=model.num_models)
     keep = reprojection_residuals(mid) <= max_reproj_error
     log.debug("bundle adjustment: %d of %d observations beyond %.2f px removed", int((~keep).sum()), len(keep),
               max_reproj_error)
     rec = _from_numpy(mid, mid.track_xy, keep)
-    pycolmap.bundle_adjustment(rec, opts)
+    _adjust(rec, opts)
     rec.update_point_3d_errors()
     if export_dir is not None:
         if frames is not None:
