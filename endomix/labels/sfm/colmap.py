@@ -479,8 +479,9 @@ def load_model(model_dir: str | Path, width: int, height: int) -> SparseModel:
 
 def _from_numpy(model: SparseModel, track_xy: np.ndarray, keep: np.ndarray):
     """A pycolmap.Reconstruction of ``model`` with the observations ``track_xy`` (our convention) where
-    ``keep``: one camera, one trivial frame per registered image (image id = index + 1), one 3D point per
-    track with at least 2 kept observations."""
+    ``keep``: one camera, one trivial frame per registered image (image id = clip frame index + 1, the
+    build's database ids), whose 2D points are the tracks' observations, one 3D point per track with at
+    least 2 kept observations."""
     import pycolmap
 
     cam = pycolmap.Camera.create_from_model_name(1, model.camera_model, float(model.K[0, 0]), model.width,
@@ -498,7 +499,7 @@ def _from_numpy(model: SparseModel, track_xy: np.ndarray, keep: np.ndarray):
     for i, fid in enumerate(model.frame_ids):
         sel = order[fi[order] == i]
         img = pycolmap.Image(name=f"{int(fid):06d}.png", keypoints=xy[sel].reshape(-1, 2), camera_id=1,
-                             image_id=i + 1)
+                             image_id=int(fid) + 1)
         T = model.cam_from_world[i]
         rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
     o = model.track_offsets
@@ -508,7 +509,7 @@ def _from_numpy(model: SparseModel, track_xy: np.ndarray, keep: np.ndarray):
             continue
         track = pycolmap.Track()
         for j in els:
-            track.add_element(int(fi[j]) + 1, int(slot[j]))
+            track.add_element(int(model.frame_ids[fi[j]]) + 1, int(slot[j]))
         rec.add_point3D(model.points3D[p], track)
     return rec
 
@@ -563,7 +564,7 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     opts.ceres.solver_options.num_threads = 1
     opts.ceres.solver_options.max_num_iterations = int(iterations)  # COLMAP's global BA: 50
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    id_to_frame = {i + 1: int(f) for i, f in enumerate(model.frame_ids)}
+    id_to_frame = {int(f) + 1: int(f) for f in model.frame_ids}
     _adjust(rec, opts)
     # drop the observations the adjusted model does not explain (COLMAP's filter), adjust again
     mid = _to_numpy(rec, id_to_frame, model.width, model.height, num_models=model.num_models)
