@@ -243,6 +243,13 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     t2 = time.perf_counter()
     model, intrinsics = _map(p, seed, export_dir, shared)
     need = p.need
+    refinement = None
+    if cfg.refine_tracks:
+        from endomix.labels.sfm.refine import refine_model
+
+        # a camera held fixed in mapping (given, at the prior, the video's shared one) stays fixed
+        fixed = intrinsics["status"] in ("given", "fixed_at_prior", "shared")
+        model, refinement = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg, fixed, export_dir)
     t3 = time.perf_counter()
     n_reg = len(model.frame_ids)
     if n_reg < need:
@@ -269,6 +276,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "sfm_pairs": int(len(pairs)),
         "seed_matches": graph.num_matches,
         "intrinsics": intrinsics,
+        **({"track_refinement": refinement} if refinement is not None else {}),
         **labels.stats,
     }
     camera = {"spec": cfg.camera, "model": model.camera_model,
