@@ -98,6 +98,15 @@ def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24, tmp_pat
                        cfg.mask_erode_px)
     model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160), cfg, 0)
     refined, stats = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg, False, tmp_path)
+    # alignments run in cfg.label_threads (2) threads: one thread gives the same observations
+    from endomix.labels.sfm.refine import RefineSettings, refine_tracks, scaled_patch
+
+    one = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, erode_mask(mask, cfg.mask_erode_px),
+                        RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, 160), threads=1))
+    two = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, erode_mask(mask, cfg.mask_erode_px),
+                        RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, 160), threads=2))
+    assert np.array_equal(one.xy, two.xy) and np.array_equal(one.aligned, two.aligned)
+    assert one.stats["refined"] == stats["refined"]
     # the export is the adjusted model (what re-labelling from DATASET/colmap/<clip> reads)
     back = load_model(tmp_path, 160, 160)
     np.testing.assert_allclose(back.points3D, refined.points3D)

@@ -127,7 +127,7 @@ class SfmConfig:
     affine_check_k: int = 10
     affine_check_px: float = 1.5
     min_corr_per_pair: int = 50
-    label_threads: int = 2                # pairs labelled in this many threads (same labels as 1)
+    label_threads: int = 2                # pairs labelled, tracks refined in this many threads (same bytes as 1)
     max_corr_per_pair: int = 0            # 0 = keep all
     # intrinsics you can trust (docs/sfm.md, "Intrinsics"): a self-calibrated camera whose focal
     # leaves this field of view (degrees, across the FOV mask's width), or whose aspect, principal

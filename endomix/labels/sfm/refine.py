@@ -23,6 +23,7 @@ et al., 2021). The caller re-runs bundle adjustment with the refined observation
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -46,6 +47,7 @@ class RefineSettings:
     min_ncc: float = 0.8        # ECC correlation below this: the original observation is kept
     iterations: int = 50
     blur_sigma: float = 1.0     # Gaussian blur of the frames before aligning (noise, aliasing)
+    threads: int = 2            # alignments run in this many threads (same result as 1)
 
 
 def reference_observations(model: SparseModel) -> np.ndarray:
@@ -163,31 +165,37 @@ def refine_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.nd
     failed = 0
     shifts = []
     S = s.patch_px
-    patches: dict[int, np.ndarray] = {}
-    # in track order: each reference patch is cut once, for its track's first other observation
-    for i in progress(todo, desc="refine tracks", total=len(todo)):
-        p = int(tp[i])
-        r = int(ref[p])
-        if p not in patches:
-            patches[p] = cv2.getRectSubPix(gray[int(model.track_frames[r])], (S, S),
-                                           (float(xy[r, 0]), float(xy[r, 1])))
-        out = align_patch(patches[p], gray[int(model.track_frames[i])], A[i], xy[i], s)
-        if out is None:
-            failed += 1
-            continue
-        new, cc = out
-        ncc[i] = cc
-        d = float(np.hypot(*(new - xy[i])))
-        if cc < s.min_ncc or d > s.max_shift_px or not np.all(np.isfinite(new)):
-            failed += 1
-            continue
-        ix, iy = int(round(new[0])), int(round(new[1]))
-        if not (0 <= iy < mask.shape[0] and 0 <= ix < mask.shape[1] and mask[iy, ix]):
-            failed += 1
-            continue
-        xy[i] = new
-        moved[i] = True
-        shifts.append(d)
+    # each reference patch cut once, from the unrefined positions (references are never moved)
+    patches = {int(p): cv2.getRectSubPix(gray[int(model.track_frames[ref[p]])], (S, S),
+                                         (float(xy[ref[p], 0]), float(xy[ref[p], 1])))
+               for p in np.unique(tp[todo])}
+
+    def align_block(block: np.ndarray) -> list:
+        return [align_patch(patches[int(tp[i])], gray[int(model.track_frames[i])], A[i], xy[i], s) for i in block]
+
+    # Every alignment depends on its observation alone and the results are applied in order, so
+    # any thread count gives the same bytes; OpenCV releases the GIL inside ECC.
+    blocks = [todo[k:k + 1024] for k in range(0, len(todo), 1024)]
+    with ThreadPoolExecutor(max(1, s.threads)) as ex:
+        found = list(progress(ex.map(align_block, blocks), desc="refine tracks", total=len(blocks)))
+    for block, outs in zip(blocks, found, strict=True):
+        for i, out in zip(block, outs, strict=True):
+            if out is None:
+                failed += 1
+                continue
+            new, cc = out
+            ncc[i] = cc
+            d = float(np.hypot(*(new - xy[i])))
+            if cc < s.min_ncc or d > s.max_shift_px or not np.all(np.isfinite(new)):
+                failed += 1
+                continue
+            ix, iy = int(round(new[0])), int(round(new[1]))
+            if not (0 <= iy < mask.shape[0] and 0 <= ix < mask.shape[1] and mask[iy, ix]):
+                failed += 1
+                continue
+            xy[i] = new
+            moved[i] = True
+            shifts.append(d)
     sh = np.asarray(shifts)
     stats = {"observations": int(L), "references": int(len(ref)), "refined": int(moved.sum()),
              "kept_original": int(failed),
@@ -213,7 +221,8 @@ def refine_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray,
     the model with them (``colmap.bundle_adjust``). ``frames`` are indexed by clip frame index, ``mask``
     is the eroded FOV mask, ``cfg`` an SfmConfig. Returns the adjusted model and the stage's figures."""
     s = RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, max(model.width, model.height)),
-                       max_shift_px=cfg.refine_max_shift_px, min_ncc=cfg.refine_min_ncc)
+                       max_shift_px=cfg.refine_max_shift_px, min_ncc=cfg.refine_min_ncc,
+                       threads=cfg.label_threads)
     res = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, s)
     out = colmap.bundle_adjust(model, res.xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
                                export_dir=export_dir, frames=frames)
