@@ -104,8 +104,10 @@ def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> N
 RECIPES = {
     "before": {"sift_matching": "opencv", "verify_threads": 1, "verify_model": "shared_focal", "label_threads": 1,
                "long_gap_step": 1, "mapper": "incremental", "ba_global_frames_ratio": 1.1,
-               "ba_global_points_ratio": 1.1},
+               "ba_global_points_ratio": 1.1, "refine_tracks": False},
     "after": {},
+    # the speed path alone, without issue 9's track refinement (on by default)
+    "after-norefine": {"refine_tracks": False},
     "after-global": {"mapper": "global"},
     "after-keyframes": {"long_gap_step": 3},
 }
