@@ -4,10 +4,11 @@ real bladder frames, matches far better on pairs made from 3 other frames it nev
 Measured here (torch 2.14.1 CPU, 1 thread, seed 0): held-out PCK@5 / PCK@10 of the identity
 matcher (x_t = x_s: "nothing moved") 6.0 / 26.0 %, at initialisation 33.8 / 51.2 %, after 3 epochs
 of 16 steps (batch 4, 128 px) 54.2 / 79.3 % (2026-12-16; 7.2 / 26.3, 31.0 / 51.2, 53.3 / 77.8 on the
-session-1 code: the held-out pairs' labels changed since, the identity row with them) (about 100 s on 2 busy shared cores; 268 s under heavy
-load). The bar is the identity row, as a matcher is only useful where it beats doing nothing; the
-test asks for +15 points of PCK@10 over the identity and over the initial weights (which score above
-the identity here), leaving about 11 points of slack over the stricter of the two.
+session-1 code: the held-out pairs differ since, the identity row moved too); about 100 s on 2
+busy shared cores, 268 s under heavy load. The bar is the identity row, as a matcher is only
+useful where it beats doing nothing; the test asks for +15 points of PCK@10 over the identity and
+over the initial weights (which score above the identity here), leaving about 11 points of slack
+over the stricter of the two.
 """
 
 from __future__ import annotations

@@ -42,6 +42,9 @@ Mask = Annotated[Path | None, _Opt("--mask", help="A known FOV mask (PNG, white 
 SharedCamera = Annotated[bool | None, _Opt("--shared-camera/--per-clip-camera", help="One camera per source "
                                            "video: calibrated on its best clips, fixed for all (default), or "
                                            "each clip self-calibrated on its own.")]
+RefineTracks = Annotated[bool | None, _Opt("--refine-tracks/--no-refine-tracks", help="Align every track's "
+                                           "observations to one reference patch, then bundle-adjust (default: "
+                                           "more accurate labels, about 2x the time; docs/sfm.md).")]
 Config = Annotated[Path | None, _Opt("--config", help="TOML recipe with a [build_sfm] table.")]
 
 
@@ -80,6 +83,7 @@ def register(app: typer.Typer) -> None:
         fov_deg: FovDeg = None,
         mask: Mask = None,
         shared_camera: SharedCamera = None,
+        refine_tracks: RefineTracks = None,
         config: Config = None,
         keep_cache: KeepCache = False,
         cache_dir: CacheDir = None,
@@ -111,7 +115,7 @@ def register(app: typer.Typer) -> None:
                 "domain": domain, "seed": seed, "device": device,
                 "fov_deg": parse_fov_range(fov_deg) if fov_deg is not None else None,
                 "mask": str(mask.resolve()) if mask is not None else None,
-                "shared_camera": shared_camera,
+                "shared_camera": shared_camera, "refine_tracks": refine_tracks,
             }, section=section)
             ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]
                                 ray_address=ray_address, pipeline=pipeline)

@@ -557,7 +557,8 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     aligned with ``model.track_xy``; only those where ``keep``): poses, points and (unless
     ``fixed_intrinsics``) the focal length and distortion are refined, single-threaded (deterministic).
     Observations reprojecting beyond ``max_reproj_error`` px afterwards are removed, points left with
-    fewer than 2 observations too, and the rest adjusted once more. Returns the adjusted model (same
+    fewer than 2 observations too, and the rest adjusted once more; points whose mean error then
+    exceeds ``max_reproj_error`` are removed. Returns the adjusted model (same
     frames; points renumbered); with ``export_dir`` its cameras.bin, images.bin and points3D.bin
     replace those there (point colours from ``frames``, indexed by clip frame index, when given)."""
     import pycolmap
@@ -583,6 +584,12 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     rec = _from_numpy(mid, mid.track_xy, keep)
     _adjust(rec, opts)
     rec.update_point_3d_errors()
+    # a point the second adjustment left unexplained (its mean error beyond the filter, or one that
+    # diverged: errors of 1e38 px were seen) is no surface point: it gets no labels
+    bad = [pid for pid, p in rec.points3D.items() if not np.isfinite(p.error) or p.error > max_reproj_error]
+    for pid in bad:
+        rec.delete_point3D(pid)
+    log.debug("bundle adjustment: %d points beyond %.2f px after the second pass removed", len(bad), max_reproj_error)
     if export_dir is not None:
         if frames is not None:
             _colour_points(rec, {iid: frames[f] for iid, f in id_to_frame.items()})
