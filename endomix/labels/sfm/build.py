@@ -203,7 +203,8 @@ def _map(p: SeedStage, seed: int, export_dir: str | Path | None,
 def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
                    cache_dir: str | Path | None = None) -> dict[str, Any]:
     """Self-calibrate one clip for its video's shared camera: match, map with ``cfg.camera``, check the
-    intrinsics (:func:`trust_intrinsics`); no labels, no export. Returns what ranking needs (JSON):
+    intrinsics (:func:`trust_intrinsics`), refine the tracks (with ``cfg.refine_tracks``); no labels,
+    no export. Returns what ranking needs (JSON):
     clip, status (an intrinsics status, or ``failed`` with ``reason``), registered share, mean
     reprojection error, 3D points, camera model, K, dist, focal and the prior."""
     from endomix.ingest.clips import load_clip
@@ -216,6 +217,13 @@ def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         model, info = _map(p, seed, None, None)
         if len(model.frame_ids) < p.need:
             raise InputError(f"registered {len(model.frame_ids)} of {len(p.frames)} frames (need {p.need})")
+        if cfg.refine_tracks and info["status"] in ("self_calibrated", "remapped_pinhole"):
+            from endomix.labels.sfm.refine import refine_model
+
+            # the clips are then mapped with this camera held fixed and refined with it fixed, so it
+            # must be the refined one: refinement is what brings a self-calibrated focal close
+            # (SimCol3D: +13.3% -> -0.7%, docs/sfm.md)
+            model, _ = refine_model(model, p.frames, erode_mask(p.mask, cfg.mask_erode_px), cfg, False, None)
     except InputError as exc:
         return {**out, "status": "failed", "reason": str(exc), "mean_reprojection_error": None}
     return {**out, "status": info["status"], "reasons": info["reasons"],
