@@ -57,7 +57,7 @@ def collect(root: Path) -> dict:
                               "within_3px_scored": float(np.mean(e[ok] <= 3)),
                               "focal": float(clip.K[0, 0, 0]), "focal_gt": float(gt.seq.K[0, 0] * sx),
                               "size": [clip.width, clip.height], "frames": int(len(clip.frame_ids))})
-    return {"pairs": pairs, "clips": clips, "limits": limits(clips)}
+    return {"pairs": pairs, "clips": clips, "limits": limits(clips), "observed_limits": observed_limits(clips)}
 
 
 def limits(clips: list[dict]) -> list[list[float]]:
@@ -116,6 +116,21 @@ def plot(d: dict, path: Path) -> None:
     fig.savefig(path, dpi=100)
 
 
+def observed_limits(clips: list[dict]) -> list[list[float]]:
+    """(image diagonal, limit) per calibrated size: 0.9 x the running minimum (from the largest size
+    down) of the default clips' observed-in-both share, so a smaller clip never gets a looser limit."""
+    by_size: dict[float, float] = {}
+    for c in clips:
+        if "default" in c["clip"] and c["observed_both"] is not None:
+            d = float(np.hypot(*c["size"]))
+            by_size[d] = min(by_size.get(d, 1.0), c["observed_both"])
+    out, run = [], 1.0
+    for d in sorted(by_size, reverse=True):
+        run = min(run, by_size[d])
+        out.append([d, round(0.9 * run, 3)])
+    return out[::-1]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path)
@@ -130,6 +145,8 @@ def main() -> None:
     for c in d["clips"]:
         print(json.dumps(c))
     print("residual p95 limits (image diagonal px, limit px):", d["limits"])
+    if "observed_limits" in d:
+        print("observed-in-both limits (image diagonal px, share):", d["observed_limits"])
     if a.plot:
         plot(d, a.plot)
 

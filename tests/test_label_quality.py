@@ -196,19 +196,24 @@ def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
     from endomix.report.audit import AuditConfig, audit_dataset
 
     cfg = AuditConfig()
-    assert cfg.residual_limit(192, 192) == pytest.approx(1.29) and cfg.residual_limit(96, 96) == pytest.approx(1.29)
-    assert cfg.residual_limit(256, 256) == pytest.approx(1.53) and cfg.residual_limit(384, 384) == pytest.approx(1.53)
-    assert cfg.residual_limit(1024, 768) == pytest.approx(1.53)  # constant beyond the calibrated sizes
-    assert 1.29 < cfg.residual_limit(224, 224) < 1.53
+    assert cfg.residual_limit(192, 192) == pytest.approx(0.61) and cfg.residual_limit(96, 96) == pytest.approx(0.61)
+    assert cfg.residual_limit(256, 256) == pytest.approx(0.68) and cfg.residual_limit(384, 384) == pytest.approx(0.68)
+    assert cfg.residual_limit(1024, 768) == pytest.approx(0.68)  # constant beyond the calibrated sizes
+    assert 0.61 < cfg.residual_limit(224, 224) < 0.68
     assert AuditConfig(residual_p95_limit=0.7).residual_limit(256, 256) == 0.7  # a fixed limit replaces the table
+    # the observed-in-both share's limit falls with the size (larger clips project more labels)
+    assert cfg.observed_limit(192, 192) == pytest.approx(0.138) and cfg.observed_limit(384, 384) == pytest.approx(0.1)
+    assert cfg.observed_limit(256, 256) == pytest.approx(0.128)
+    assert AuditConfig(min_observed_both=0.2).observed_limit(384, 384) == 0.2
 
-    def clip(size: int, p95: float, name: str):
+    def clip(size: int, p95: float, name: str, both: float = 1.0):
         rng = np.random.default_rng(5)
         n = 400
-        # residuals whose 95th percentile is p95: a demo clip at 256 px has 1.36-1.39 px (README)
+        # residuals whose 95th percentile is p95: the demo clips at 256 px have 0.64 px (README)
         r = (np.linspace(0, 1, 2 * n) ** 2 * p95 / 0.95 ** 2).astype(np.float32)
         q = {"track_length": np.full(n, 5, np.int32), "tri_angle_deg": np.full(n, 3, np.float32),
-             "point_error_px": np.full(n, 0.3, np.float32), "observed": np.full(n, 3, np.uint8),
+             "point_error_px": np.full(n, 0.3, np.float32),
+             "observed": np.where(np.arange(n) < both * n, 3, 1).astype(np.uint8),
              "residual_s_px": r[:n], "residual_t_px": r[n:]}
         frames = [rng.integers(0, 255, (size, size, 3), dtype=np.uint8) for _ in range(2)]
         rec = ClipRecord(clip_id=name, domain="sim", label_type="sfm", frames=frames,
@@ -220,10 +225,14 @@ def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
         build_dataset(out, [{"id": name}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
         return audit_dataset(out, None, AuditConfig()).summary["clips"][0]
 
-    demo = clip(256, 1.39, "demo256")
-    assert abs(demo["residual_p95"] - 1.39) < 0.01 and demo["residual_p95_limit"] == pytest.approx(1.53)
+    demo = clip(256, 0.644, "demo256")
+    assert abs(demo["residual_p95"] - 0.644) < 0.01 and demo["residual_p95_limit"] == pytest.approx(0.68)
     assert demo["flags"] == []
     bad = clip(256, 2.5, "bad256")  # a clip that fits its keypoints far worse than any simulated one
-    assert bad["flags"] == ["residual p95 2.50 px above 1.53 px (the limit at 256x256)"]
-    small = clip(192, 1.39, "demo192")  # the same residuals at 192 px are above everything measured there
-    assert small["flags"] and small["flags"][0].startswith("residual p95 1.39 px above 1.29 px")
+    assert bad["flags"] == ["residual p95 2.50 px above 0.68 px (the limit at 256x256)"]
+    small = clip(192, 0.644, "demo192")  # the same residuals at 192 px are above everything measured there
+    assert small["flags"] and small["flags"][0].startswith("residual p95 0.64 px above 0.61 px")
+    # the demo clips' 14% observed in both frames pass at 256 px; 8% is below every simulated clip
+    assert clip(256, 0.5, "both14", both=0.14)["flags"] == []
+    few = clip(256, 0.5, "both8", both=0.08)
+    assert few["flags"] == ["only 8.0% of labels observed in both frames (below 12.8%, the limit at 256x256)"]

@@ -43,7 +43,10 @@ THRESHOLDS_PX = (1.0, 3.0, 5.0)
 
 # (image diagonal px, residual p95 limit px), from benchmarks/self_audit_calibration.py (docs/audit.md,
 # "Calibration"): 1.1 x the largest clip p95 of the default labelling at that size or a smaller one
-RESIDUAL_P95_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 1.29), (256, 1.53), (384, 1.53)))
+# calibrated on simulated clips built with track refinement (benchmarks/self_audit_calibration.py,
+# docs/audit.md "Calibration"), as (image diagonal px, limit) points
+RESIDUAL_P95_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.61), (256, 0.68), (384, 0.68)))
+OBSERVED_BOTH_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.138), (256, 0.128), (384, 0.1)))
 
 
 @dataclass(frozen=True)
@@ -68,10 +71,12 @@ class AuditConfig:
     # residual p95 limit by image size: (image diagonal px, limit px) points, linear in between and
     # constant beyond; each limit is 1.1 x the largest p95 of a default-labelled simulated clip at
     # that size or a smaller one (192, 256 and 384 px squares). residual_p95_limit, when set,
-    # replaces the table.
+    # replaces the table. The observed-in-both share's limit likewise: 0.9 x the smallest share of a
+    # default clip at that size or a larger one; min_observed_both, when set, replaces it.
     residual_p95_limits: tuple[tuple[float, float], ...] = RESIDUAL_P95_LIMITS
     residual_p95_limit: float | None = None
-    min_observed_both: float = 0.15
+    observed_both_limits: tuple[tuple[float, float], ...] = OBSERVED_BOTH_LIMITS
+    min_observed_both: float | None = None
     min_registered_ratio: float = 0.9
 
     def residual_limit(self, width: int, height: int) -> float:
@@ -81,6 +86,13 @@ class AuditConfig:
         d, lim = zip(*sorted(self.residual_p95_limits), strict=True)
         return float(np.interp(np.hypot(width, height), d, lim))
 
+    def observed_limit(self, width: int, height: int) -> float:
+        """The least share of labels observed in both frames for a clip of ``width`` x ``height``."""
+        if self.min_observed_both is not None:
+            return float(self.min_observed_both)
+        d, lim = zip(*sorted(self.observed_both_limits), strict=True)
+        return float(np.interp(np.hypot(width, height), d, lim))
+
     def validate(self) -> None:
         if self.max_pairs is not None and self.max_pairs < 1:
             raise InputError(f"--max-pairs must be >= 1, got {self.max_pairs}")
@@ -88,6 +100,8 @@ class AuditConfig:
             raise InputError(f"coverage radius must be > 0, got {self.radius}")
         if not self.residual_p95_limits or any(len(x) != 2 or min(x) <= 0 for x in self.residual_p95_limits):
             raise InputError("residual_p95_limits must be (image diagonal px, limit px) pairs of positive numbers")
+        if not self.observed_both_limits or any(len(x) != 2 or min(x) <= 0 for x in self.observed_both_limits):
+            raise InputError("observed_both_limits must be (image diagonal px, share) pairs of positive numbers")
 
 
 @dataclass
@@ -442,9 +456,9 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
     against the 3D point's own keypoint, in the source and target frames where it is observed),
     the share of labels observed in both frames, the triangulation angle; from the clip's quality:
     the focal length, its prior and how far the camera is trusted. ``flags`` lists what looks
-    wrong (camera suspect or re-mapped, few registered frames, residual p95 above
-    ``residual_p95_limit``, fewer than ``min_observed_both`` of the labels observed in both frames,
-    no stored quality). The limits come from the simulator (docs/audit.md, "Calibration").
+    wrong (camera suspect or re-mapped, few registered frames, residual p95 above the limit for the
+    clip's size, a share of labels observed in both frames below the limit for its size, no stored
+    quality). The limits come from the simulator (docs/audit.md, "Calibration").
     """
     out: dict[str, Any] = {}
     flags = []
@@ -482,9 +496,11 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
     if out["residual_p95"] is not None and out["residual_p95"] > limit:
         flags.append(f"residual p95 {out['residual_p95']:.2f} px above {limit:.2f} px (the limit at "
                      f"{clip.width}x{clip.height})")
-    if out["observed_both"] is not None and out["observed_both"] < cfg.min_observed_both:
-        flags.append(f"only {out['observed_both']:.0%} of labels observed in both frames "
-                     f"(below {cfg.min_observed_both:.0%})")
+    olim = cfg.observed_limit(clip.width, clip.height)
+    out["observed_both_limit"] = olim
+    if out["observed_both"] is not None and out["observed_both"] < olim:
+        flags.append(f"only {out['observed_both']:.1%} of labels observed in both frames "
+                     f"(below {olim:.1%}, the limit at {clip.width}x{clip.height})")
     out["flags"] = flags
     return out
 
@@ -625,6 +641,8 @@ def audit_dataset(
             "seed": cfg.seed,
             "residual_p95_limit": cfg.residual_p95_limit,
             "residual_p95_limits": [list(x) for x in cfg.residual_p95_limits],
+            "min_observed_both": cfg.min_observed_both,
+            "observed_both_limits": [list(x) for x in cfg.observed_both_limits],
         },
         "clips": rows,
         "overall": overall,
