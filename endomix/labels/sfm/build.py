@@ -32,6 +32,7 @@ from endomix.labels.sfm.intrinsics import FocalPrior, IntrinsicsLimits, check_in
 from endomix.labels.sfm.labels import LabelResult, label_model
 from endomix.labels.sfm.matchers import choose_matcher, make_matcher, match_clip
 from endomix.labels.sfm.pairs import sfm_pairs
+from endomix.labels.sfm.shared_camera import CALIBRATED
 from endomix.shards.format import ClipRecord
 
 log = logging.getLogger(__name__)
@@ -96,6 +97,10 @@ def clip_sha256(clip) -> str:
         if p.is_file():
             h.update(p.read_bytes())
     return h.hexdigest()
+
+
+# intrinsics statuses whose camera was held fixed in mapping (and stays fixed in track refinement)
+FIXED = ("given", "fixed_at_prior", "shared")
 
 
 @dataclass
@@ -217,7 +222,7 @@ def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         model, info = _map(p, seed, None, None)
         if len(model.frame_ids) < p.need:
             raise InputError(f"registered {len(model.frame_ids)} of {len(p.frames)} frames (need {p.need})")
-        if cfg.refine_tracks and info["status"] in ("self_calibrated", "remapped_pinhole"):
+        if cfg.refine_tracks and info["status"] in CALIBRATED:
             from endomix.labels.sfm.refine import refine_model
 
             # the clips are then mapped with this camera held fixed and refined with it fixed, so it
@@ -251,19 +256,21 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     t2 = time.perf_counter()
     model, intrinsics = _map(p, seed, export_dir, shared)
     need = p.need
+    n_reg = len(model.frame_ids)
+    if n_reg < need:
+        raise InputError(f"SfM registered {n_reg} of {len(frames)} frames (need {need}: min_registered "
+                         f"{cfg.min_registered}, min_registered_ratio {cfg.min_registered_ratio})")
+    # refinement keeps the registered frames, so a clip that fails above is refused before it
+    eroded = erode_mask(mask, cfg.mask_erode_px)
     refinement = None
     if cfg.refine_tracks:
         from endomix.labels.sfm.refine import refine_model
 
         # a camera held fixed in mapping (given, at the prior, the video's shared one) stays fixed
-        fixed = intrinsics["status"] in ("given", "fixed_at_prior", "shared")
-        model, refinement = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg, fixed, export_dir)
+        fixed = intrinsics["status"] in FIXED
+        model, refinement = refine_model(model, frames, eroded, cfg, fixed, export_dir)
     t3 = time.perf_counter()
-    n_reg = len(model.frame_ids)
-    if n_reg < need:
-        raise InputError(f"SfM registered {n_reg} of {len(frames)} frames (need {need}: min_registered "
-                         f"{cfg.min_registered}, min_registered_ratio {cfg.min_registered_ratio})")
-    labels = label_model(model, erode_mask(mask, cfg.mask_erode_px), cfg, seed, rng)
+    labels = label_model(model, eroded, cfg, seed, rng)
     t4 = time.perf_counter()
     if len(labels.pairs) == 0:
         raise InputError(f"SfM registered {n_reg} frames but no pair kept >= {cfg.min_corr_per_pair} "
@@ -289,7 +296,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     }
     camera = {"spec": cfg.camera, "model": model.camera_model,
               "colmap_params": model.camera_params.tolist(), "dist": model.dist.tolist(),
-              "fixed": intrinsics["status"] in ("given", "fixed_at_prior", "shared"),
+              "fixed": intrinsics["status"] in FIXED,
               "model_used": model.camera_model,
               "status": intrinsics["status"], "source": intrinsics["camera_source"], "mask": cfg.mask}
     if intrinsics["camera_source"] in ("shared", "per_clip_fallback"):
