@@ -196,17 +196,25 @@ def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
     from endomix.report.audit import AuditConfig, audit_dataset
 
     cfg = AuditConfig()
-    assert cfg.residual_limit(192, 192) == pytest.approx(0.61) and cfg.residual_limit(96, 96) == pytest.approx(0.61)
-    assert cfg.residual_limit(256, 256) == pytest.approx(0.68) and cfg.residual_limit(384, 384) == pytest.approx(0.68)
-    assert cfg.residual_limit(1024, 768) == pytest.approx(0.68)  # constant beyond the calibrated sizes
-    assert 0.61 < cfg.residual_limit(224, 224) < 0.68
+    # builds with track completion (the default; docs/audit.md "Calibration"): one limit at every size
+    assert cfg.residual_limit(192, 192) == pytest.approx(0.86) and cfg.residual_limit(384, 384) == pytest.approx(0.86)
+    assert cfg.observed_limit(256, 256) == pytest.approx(0.427)
+    # builds without it (pipelines/sfm_fast.toml): the earlier table, by size
+    old = {"completed": False}
+    assert cfg.residual_limit(192, 192, **old) == pytest.approx(0.61)
+    assert cfg.residual_limit(96, 96, **old) == pytest.approx(0.61)
+    assert cfg.residual_limit(256, 256, **old) == pytest.approx(0.68)
+    assert cfg.residual_limit(384, 384, **old) == pytest.approx(0.68)
+    assert cfg.residual_limit(1024, 768, **old) == pytest.approx(0.68)  # constant beyond the calibrated sizes
+    assert 0.61 < cfg.residual_limit(224, 224, **old) < 0.68
     assert AuditConfig(residual_p95_limit=0.7).residual_limit(256, 256) == 0.7  # a fixed limit replaces the table
     # the observed-in-both share's limit falls with the size (larger clips project more labels)
-    assert cfg.observed_limit(192, 192) == pytest.approx(0.138) and cfg.observed_limit(384, 384) == pytest.approx(0.1)
-    assert cfg.observed_limit(256, 256) == pytest.approx(0.128)
+    assert cfg.observed_limit(192, 192, **old) == pytest.approx(0.138)
+    assert cfg.observed_limit(384, 384, **old) == pytest.approx(0.1)
+    assert cfg.observed_limit(256, 256, **old) == pytest.approx(0.128)
     assert AuditConfig(min_observed_both=0.2).observed_limit(384, 384) == 0.2
 
-    def clip(size: int, p95: float, name: str, both: float = 1.0):
+    def clip(size: int, p95: float, name: str, both: float = 1.0, completed: bool = False):
         rng = np.random.default_rng(5)
         n = 400
         # residuals whose 95th percentile is p95: the demo clips at 256 px have 0.64 px (README)
@@ -219,12 +227,20 @@ def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
         rec = ClipRecord(clip_id=name, domain="sim", label_type="sfm", frames=frames,
                          fov_masks=[np.ones((size, size), bool)] * 2, pairs=np.array([[0, 1]], np.int32),
                          correspondences=[rng.uniform(2, size - 3, (n, 4)).astype(np.float32)],
-                         frame_ids=np.arange(2), corr_quality=[q], provenance={"clip": {"n_frames": 2}},
+                         frame_ids=np.arange(2), corr_quality=[q],
+                         provenance={"clip": {"n_frames": 2}, "options": {"complete_tracks": completed}},
                          quality={"intrinsics": {"status": "self_calibrated", "suspect": False}, "frames_total": 2})
         out = tmp_path / name
         build_dataset(out, [{"id": name}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
         return audit_dataset(out, None, AuditConfig()).summary["clips"][0]
 
+    # with completion: the simulated default clips' worst p95 was 0.78 px, their least share 47.4%
+    done = clip(384, 0.78, "done384", both=0.5, completed=True)
+    assert done["flags"] == [] and done["residual_p95_limit"] == pytest.approx(0.86), done
+    worse = clip(384, 1.2, "worse384", both=0.3, completed=True)
+    assert worse["flags"] == ["residual p95 1.20 px above 0.86 px (the limit at 384x384)",
+                              "only 30.0% of labels observed in both frames (below 42.7%, the limit at 384x384)"]
+    # without completion, the earlier limits: the sfm_fast demo's 0.64 px and 14% pass at 256 px
     demo = clip(256, 0.644, "demo256")
     assert abs(demo["residual_p95"] - 0.644) < 0.01 and demo["residual_p95_limit"] == pytest.approx(0.68)
     assert demo["flags"] == []
@@ -232,7 +248,7 @@ def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
     assert bad["flags"] == ["residual p95 2.50 px above 0.68 px (the limit at 256x256)"]
     small = clip(192, 0.644, "demo192")  # the same residuals at 192 px are above everything measured there
     assert small["flags"] and small["flags"][0].startswith("residual p95 0.64 px above 0.61 px")
-    # the demo clips' 14% observed in both frames pass at 256 px; 8% is below every simulated clip
+    # 14% observed in both frames passes at 256 px; 8% is below every simulated clip
     assert clip(256, 0.5, "both14", both=0.14)["flags"] == []
     few = clip(256, 0.5, "both8", both=0.08)
     assert few["flags"] == ["only 8.0% of labels observed in both frames (below 12.8%, the limit at 256x256)"]

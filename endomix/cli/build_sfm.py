@@ -45,6 +45,9 @@ SharedCamera = Annotated[bool | None, _Opt("--shared-camera/--per-clip-camera", 
 RefineTracks = Annotated[bool | None, _Opt("--refine-tracks/--no-refine-tracks", help="Align every track's "
                                            "observations to one reference patch, then bundle-adjust (default: "
                                            "more accurate labels, about 2x the time; docs/sfm.md).")]
+CompleteTracks = Annotated[bool | None, _Opt("--complete-tracks/--no-complete-tracks", help="Look for every "
+                                             "point in the frames near its track where it was not detected, then "
+                                             "bundle-adjust (default: about 2x the long-gap labels; docs/sfm.md).")]
 Config = Annotated[Path | None, _Opt("--config", help="TOML recipe with a [build_sfm] table.")]
 
 
@@ -84,6 +87,7 @@ def register(app: typer.Typer) -> None:
         mask: Mask = None,
         shared_camera: SharedCamera = None,
         refine_tracks: RefineTracks = None,
+        complete_tracks: CompleteTracks = None,
         config: Config = None,
         keep_cache: KeepCache = False,
         cache_dir: CacheDir = None,
@@ -116,6 +120,7 @@ def register(app: typer.Typer) -> None:
                 "fov_deg": parse_fov_range(fov_deg) if fov_deg is not None else None,
                 "mask": str(mask.resolve()) if mask is not None else None,
                 "shared_camera": shared_camera, "refine_tracks": refine_tracks,
+                "complete_tracks": complete_tracks,
             }, section=section)
             ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]
                                 ray_address=ray_address, pipeline=pipeline)

@@ -42,11 +42,16 @@ THRESHOLDS_PX = (1.0, 3.0, 5.0)
 
 
 # (image diagonal px, residual p95 limit px), from benchmarks/self_audit_calibration.py (docs/audit.md,
-# "Calibration"): 1.1 x the largest clip p95 of the default labelling at that size or a smaller one
-# calibrated on simulated clips built with track refinement (benchmarks/self_audit_calibration.py,
-# docs/audit.md "Calibration"), as (image diagonal px, limit) points
-RESIDUAL_P95_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.61), (256, 0.68), (384, 0.68)))
-OBSERVED_BOTH_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.138), (256, 0.128), (384, 0.1)))
+# "Calibration"): 1.1 x the largest clip p95 of the default labelling at that size or a smaller one,
+# calibrated on simulated clips built with track refinement and completion (the default)
+RESIDUAL_P95_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.86), (256, 0.86), (384, 0.86)))
+OBSERVED_BOTH_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.427), (256, 0.427), (384, 0.427)))
+# ... and on builds without track completion (complete_tracks = false, e.g. pipelines/sfm_fast.toml),
+# whose tracks are shorter: fewer labels observed in both frames, observations fitting closer
+RESIDUAL_P95_LIMITS_UNCOMPLETED = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.61), (256, 0.68),
+                                                                                  (384, 0.68)))
+OBSERVED_BOTH_LIMITS_UNCOMPLETED = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.138), (256, 0.128),
+                                                                                   (384, 0.1)))
 
 
 @dataclass(frozen=True)
@@ -73,24 +78,31 @@ class AuditConfig:
     # that size or a smaller one (192, 256 and 384 px squares). residual_p95_limit, when set,
     # replaces the table. The observed-in-both share's limit likewise: 0.9 x the smallest share of a
     # default clip at that size or a larger one; min_observed_both, when set, replaces it.
+    # The *_uncompleted tables apply to clips built without track completion (their provenance).
     residual_p95_limits: tuple[tuple[float, float], ...] = RESIDUAL_P95_LIMITS
+    residual_p95_limits_uncompleted: tuple[tuple[float, float], ...] = RESIDUAL_P95_LIMITS_UNCOMPLETED
     residual_p95_limit: float | None = None
     observed_both_limits: tuple[tuple[float, float], ...] = OBSERVED_BOTH_LIMITS
+    observed_both_limits_uncompleted: tuple[tuple[float, float], ...] = OBSERVED_BOTH_LIMITS_UNCOMPLETED
     min_observed_both: float | None = None
     min_registered_ratio: float = 0.9
 
-    def residual_limit(self, width: int, height: int) -> float:
-        """The residual p95 limit (px) for a clip of ``width`` x ``height``."""
+    def residual_limit(self, width: int, height: int, completed: bool = True) -> float:
+        """The residual p95 limit (px) for a clip of ``width`` x ``height`` (built with track
+        completion or not)."""
         if self.residual_p95_limit is not None:
             return float(self.residual_p95_limit)
-        d, lim = zip(*sorted(self.residual_p95_limits), strict=True)
+        table = self.residual_p95_limits if completed else self.residual_p95_limits_uncompleted
+        d, lim = zip(*sorted(table), strict=True)
         return float(np.interp(np.hypot(width, height), d, lim))
 
-    def observed_limit(self, width: int, height: int) -> float:
-        """The least share of labels observed in both frames for a clip of ``width`` x ``height``."""
+    def observed_limit(self, width: int, height: int, completed: bool = True) -> float:
+        """The least share of labels observed in both frames for a clip of ``width`` x ``height``
+        (built with track completion or not)."""
         if self.min_observed_both is not None:
             return float(self.min_observed_both)
-        d, lim = zip(*sorted(self.observed_both_limits), strict=True)
+        table = self.observed_both_limits if completed else self.observed_both_limits_uncompleted
+        d, lim = zip(*sorted(table), strict=True)
         return float(np.interp(np.hypot(width, height), d, lim))
 
     def validate(self) -> None:
@@ -491,12 +503,15 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
     out["residual_p95"] = float(np.percentile(r, 95)) if len(r) else None
     out["observed_both"] = float(np.mean(obs == 3)) if len(obs) else None
     out["tri_angle_median"] = float(np.median(q["tri_angle_deg"][rows])) if len(rows) else None
-    limit = cfg.residual_limit(clip.width, clip.height)
+    # limits calibrated on builds like this one: with track completion (the default) or without
+    completed = bool((clip.provenance.get("options") or {}).get("complete_tracks", False))
+    out["track_completion"] = completed
+    limit = cfg.residual_limit(clip.width, clip.height, completed)
     out["residual_p95_limit"] = limit
     if out["residual_p95"] is not None and out["residual_p95"] > limit:
         flags.append(f"residual p95 {out['residual_p95']:.2f} px above {limit:.2f} px (the limit at "
                      f"{clip.width}x{clip.height})")
-    olim = cfg.observed_limit(clip.width, clip.height)
+    olim = cfg.observed_limit(clip.width, clip.height, completed)
     out["observed_both_limit"] = olim
     if out["observed_both"] is not None and out["observed_both"] < olim:
         flags.append(f"only {out['observed_both']:.1%} of labels observed in both frames "

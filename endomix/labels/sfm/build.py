@@ -208,8 +208,8 @@ def _map(p: SeedStage, seed: int, export_dir: str | Path | None,
 def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
                    cache_dir: str | Path | None = None) -> dict[str, Any]:
     """Self-calibrate one clip for its video's shared camera: match, map with ``cfg.camera``, check the
-    intrinsics (:func:`trust_intrinsics`), refine the tracks (with ``cfg.refine_tracks``); no labels,
-    no export. Returns what ranking needs (JSON):
+    intrinsics (:func:`trust_intrinsics`), refine and complete the tracks (with ``cfg.refine_tracks``,
+    ``cfg.complete_tracks``); no labels, no export. Returns what ranking needs (JSON):
     clip, status (an intrinsics status, or ``failed`` with ``reason``), registered share, mean
     reprojection error, 3D points, camera model, K, dist, focal and the prior."""
     from endomix.ingest.clips import load_clip
@@ -222,13 +222,20 @@ def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         model, info = _map(p, seed, None, None)
         if len(model.frame_ids) < p.need:
             raise InputError(f"registered {len(model.frame_ids)} of {len(p.frames)} frames (need {p.need})")
-        if cfg.refine_tracks and info["status"] in CALIBRATED:
-            from endomix.labels.sfm.refine import refine_model
-
+        if info["status"] in CALIBRATED:
             # the clips are then mapped with this camera held fixed and refined with it fixed, so it
             # must be the refined one: refinement is what brings a self-calibrated focal close
-            # (SimCol3D: +13.3% -> -0.7%, docs/sfm.md)
-            model, _ = refine_model(model, p.frames, erode_mask(p.mask, cfg.mask_erode_px), cfg, False, None)
+            # (SimCol3D: +13.3% -> -0.7%), and completion where the seed's tracks are short
+            # (SimCol3D, ALIKED+LightGlue: -5.45% -> -0.31%; docs/sfm.md)
+            eroded = erode_mask(p.mask, cfg.mask_erode_px)
+            if cfg.refine_tracks:
+                from endomix.labels.sfm.refine import refine_model
+
+                model, _ = refine_model(model, p.frames, eroded, cfg, False, None)
+            if cfg.complete_tracks:
+                from endomix.labels.sfm.complete import complete_model
+
+                model, _ = complete_model(model, p.frames, eroded, cfg, False, None)
     except InputError as exc:
         return {**out, "status": "failed", "reason": str(exc), "mean_reprojection_error": None}
     return {**out, "status": info["status"], "reasons": info["reasons"],
@@ -262,13 +269,17 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
                          f"{cfg.min_registered}, min_registered_ratio {cfg.min_registered_ratio})")
     # refinement keeps the registered frames, so a clip that fails above is refused before it
     eroded = erode_mask(mask, cfg.mask_erode_px)
-    refinement = None
+    refinement = completion = None
+    # a camera held fixed in mapping (given, at the prior, the video's shared one) stays fixed
+    fixed = intrinsics["status"] in FIXED
     if cfg.refine_tracks:
         from endomix.labels.sfm.refine import refine_model
 
-        # a camera held fixed in mapping (given, at the prior, the video's shared one) stays fixed
-        fixed = intrinsics["status"] in FIXED
         model, refinement = refine_model(model, frames, eroded, cfg, fixed, export_dir)
+    if cfg.complete_tracks:
+        from endomix.labels.sfm.complete import complete_model
+
+        model, completion = complete_model(model, frames, eroded, cfg, fixed, export_dir)
     t3 = time.perf_counter()
     labels = label_model(model, eroded, cfg, seed, rng)
     t4 = time.perf_counter()
@@ -292,6 +303,7 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         "seed_matches": graph.num_matches,
         "intrinsics": intrinsics,
         **({"track_refinement": refinement} if refinement is not None else {}),
+        **({"track_completion": completion} if completion is not None else {}),
         **labels.stats,
     }
     camera = {"spec": cfg.camera, "model": model.camera_model,

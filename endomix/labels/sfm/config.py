@@ -110,22 +110,30 @@ class SfmConfig:
     refine_max_shift_px: float = 3.0      # an alignment moving an observation further is not trusted
     refine_min_ncc: float = 0.8           # ... nor one ending below this correlation
     refine_ba_max_error_px: float = 1.0   # observations reprojecting beyond this after the BA are removed
+    # track completion after refinement (complete.py; docs/sfm.md "Track completion"): each point's
+    # reference patch aligned into the frames within complete_window of its track where it projects,
+    # usable, but was not detected; found ones become observations, then bundle adjustment again
+    complete_tracks: bool = True
+    complete_window: int = 20             # = max_gap: a label pairs frames up to max_gap apart
+    complete_max_shift_px: float = 3.0    # from the projection: farther is not the same point
+    complete_min_ncc: float = 0.85        # stricter than refinement's 0.8: nothing was detected there
     # labels
     # a point is visible in frame s if observed within s +- this; 10 (not 3) roughly doubles the labels
     # at gaps 10-20 at the same per-gap accuracy once affine_check_px is 1.5 (docs/sfm.md, "Density")
     visibility_window: int = 10
     require_target_visibility: bool = True  # ... and observed within t +- visibility_window
     occlusion_window: int = 3             # z-buffer of frame t: points observed within t +- this
-    occlusion_radius_px: float = 4.0
+    occlusion_radius_px: float = 4.0      # at 384 px, scaled with the clip's larger side (labels.occlusion_radius)
     occlusion_margin: float = 0.05        # occluded if >= min_count points are 5% nearer, within radius
-    occlusion_min_count: int = 2
+    # 1 since track completion: the z-buffer is dense and its points photometrically found (2 before)
+    occlusion_min_count: int = 1
     ransac_px: float = 1.0
     ransac_confidence: float = 0.9999
     # local-motion check: a label whose x_t is more than affine_check_px from the affine map fitted
     # to its affine_check_k nearest labels (by x_s, itself left out) is dropped (0 = off). It catches
     # points with a wrong depth, which move along the epipolar line and so pass the F-matrix RANSAC.
     affine_check_k: int = 10
-    affine_check_px: float = 1.5
+    affine_check_px: float = 0.75         # 1.5 before track completion (docs/sfm.md "Track completion")
     min_corr_per_pair: int = 50
     label_threads: int = 2                # pairs labelled, tracks refined in this many threads (same bytes as 1)
     max_corr_per_pair: int = 0            # 0 = keep all
@@ -196,6 +204,8 @@ class SfmConfig:
                              f"{self.refine_patch_px}")
         if self.refine_max_shift_px <= 0 or self.refine_ba_max_error_px <= 0 or not -1 <= self.refine_min_ncc <= 1:
             raise InputError("refine_max_shift_px and refine_ba_max_error_px must be > 0, refine_min_ncc in [-1, 1]")
+        if self.complete_window < 1 or self.complete_max_shift_px <= 0 or not -1 <= self.complete_min_ncc <= 1:
+            raise InputError("complete_window must be >= 1, complete_max_shift_px > 0, complete_min_ncc in [-1, 1]")
         if self.min_registered < 2:
             raise InputError(f"min_registered must be >= 2, got {self.min_registered}")
         from endomix.labels.sfm.intrinsics import parse_fov_range

@@ -10,7 +10,8 @@ frame as the source) a 3D point becomes a correspondence when it is
    simulator: median 2.6 px against 0.7 px at a gap of 20 frames, 192 px images);
 3. *not occluded* in t, nor in s: the frame's sparse z-buffer (every point observed within
    ``+- occlusion_window`` of the frame, projected into it) holds fewer than ``occlusion_min_count``
-   points within ``occlusion_radius_px`` pixels that are nearer by more than ``occlusion_margin``
+   points within ``occlusion_radius_px`` pixels (at 384 px, scaled with the clip's larger side:
+   :func:`occlusion_radius`) that are nearer by more than ``occlusion_margin``
    (relative z-depth). Counting, rather than taking the single nearest depth, keeps one badly
    triangulated point from hiding a whole neighbourhood;
 4. an inlier of a strict fundamental-matrix RANSAC (``ransac_px`` <= 1 px, seeded) on the pair,
@@ -171,6 +172,14 @@ def observed_xy(model: SparseModel, point_ids: np.ndarray, frame_id: int,
     return out
 
 
+def occlusion_radius(radius_at_384: float, width: int, height: int) -> float:
+    """The z-buffer radius for a clip: ``radius_at_384`` scaled with its larger side, so it covers the
+    same angle of view at every size. A fixed 4 px at 160 px spans 2.4x the surface it does at 384 px,
+    where a tube wall's own depth changes by more than the 5% margin: with one occluder enough
+    (``occlusion_min_count = 1``) that hid 57% of the long-gap labels of a 160 px clip (tests)."""
+    return float(radius_at_384) * max(width, height) / 384.0
+
+
 def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: SfmConfig) -> FrameView:
     """Project every point into registered frame ``index`` and apply visibility and occlusion."""
     fid = int(model.frame_ids[index])
@@ -185,7 +194,8 @@ def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: SfmConfig)
     visible = observed_near(tp, model.track_frames, n, fid, cfg.visibility_window)
     buf = observed_near(tp, model.track_frames, n, fid, cfg.occlusion_window) & finite & inside
     cand = np.flatnonzero(finite & inside)
-    occ = occluded(xy[cand], z[cand], xy[buf], z[buf], cfg.occlusion_radius_px, cfg.occlusion_margin,
+    occ = occluded(xy[cand], z[cand], xy[buf], z[buf], occlusion_radius(cfg.occlusion_radius_px, model.width,
+                                                                          model.height), cfg.occlusion_margin,
                    cfg.occlusion_min_count)
     usable = np.zeros(n, bool)
     usable[cand[~occ]] = True

@@ -59,36 +59,41 @@ def reference_observations(model: SparseModel) -> np.ndarray:
 
 def predicted_affines(model: SparseModel, ref: np.ndarray, k: int) -> np.ndarray:
     """(L,2,2) the linear part of the map from the reference frame to each observation's frame near
-    the point, fitted (least squares) to the projections of the point and its ``k`` nearest 3D
-    neighbours; the identity where the fit is degenerate."""
+    the point (:func:`affines_between` for every observation of ``model.track_xy``)."""
+    fi = np.searchsorted(model.frame_ids, model.track_frames)  # registered-frame index of every observation
+    return affines_between(model, model.track_point, fi[ref][model.track_point], fi, k)
+
+
+def affines_between(model: SparseModel, points: np.ndarray, src: np.ndarray, dst: np.ndarray, k: int) -> np.ndarray:
+    """(N,2,2) the linear part of the map from registered frame ``src[i]`` to ``dst[i]`` near point
+    ``points[i]``, fitted (least squares) to the projections of the point and its ``k`` nearest 3D
+    neighbours; the identity where the fit is degenerate or flips or collapses the patch."""
     n = len(model.points3D)
-    L = len(model.track_frames)
-    A = np.tile(np.eye(2), (L, 1, 1))
-    if n < 4:
+    N = len(points)
+    A = np.tile(np.eye(2), (N, 1, 1))
+    if n < 4 or N == 0:
         return A
     k = min(k, n - 1)
-    _, nb = cKDTree(model.points3D).query(model.points3D, k=k + 1)
-    tp = model.track_point
-    fi = np.searchsorted(model.frame_ids, model.track_frames)  # registered-frame index of every observation
-    ref_fi = fi[ref][tp]
+    _, nb = cKDTree(model.points3D).query(model.points3D[np.unique(points)], k=k + 1)
+    nb = nb[np.searchsorted(np.unique(points), points)]
     # project point + neighbours into every frame that needs them, one frame at a time
-    proj = np.full((L, k + 1, 2), np.nan)
-    proj_ref = np.full((L, k + 1, 2), np.nan)
-    for which, out in ((fi, proj), (ref_fi, proj_ref)):
+    proj = np.full((N, k + 1, 2), np.nan)
+    proj_src = np.full((N, k + 1, 2), np.nan)
+    for which, out in ((dst, proj), (src, proj_src)):
         for f in np.unique(which):
             sel = np.flatnonzero(which == f)
-            pts = model.points3D[nb[tp[sel]]].reshape(-1, 3)
+            pts = model.points3D[nb[sel]].reshape(-1, 3)
             pc = transform(model.cam_from_world[f], pts)
             xy, z = colmap.project(pc, model.camera_model, model.K, model.dist)
             xy[z <= 1e-9] = np.nan
             out[sel] = xy.reshape(len(sel), k + 1, 2)
-    src = proj_ref[:, 1:] - proj_ref[:, :1]
-    dst = proj[:, 1:] - proj[:, :1]
-    ok = np.isfinite(src).all(axis=2) & np.isfinite(dst).all(axis=2)
-    src = np.where(ok[..., None], src, 0.0)
-    dst = np.where(ok[..., None], dst, 0.0)
-    StS = np.einsum("lki,lkj->lij", src, src)
-    StD = np.einsum("lki,lkj->lij", src, dst)
+    a = proj_src[:, 1:] - proj_src[:, :1]
+    b = proj[:, 1:] - proj[:, :1]
+    ok = np.isfinite(a).all(axis=2) & np.isfinite(b).all(axis=2)
+    a = np.where(ok[..., None], a, 0.0)
+    b = np.where(ok[..., None], b, 0.0)
+    StS = np.einsum("lki,lkj->lij", a, a)
+    StD = np.einsum("lki,lkj->lij", a, b)
     good = (ok.sum(axis=1) >= 3) & (np.linalg.det(StS) > 1e-6)
     A[good] = np.transpose(np.linalg.solve(StS[good], StD[good]), (0, 2, 1))
     # a fit that flips or collapses the patch is no starting point; ECC starts from the identity

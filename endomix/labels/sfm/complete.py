@@ -1,0 +1,163 @@
+"""Track completion: find each 3D point in the frames near its track where it was never detected.
+
+SIFT detects a surface point in only some of the frames that see it: on the simulator a 150-frame
+384 px colon clip keeps about 800 observations per frame of about 1,500 keypoints, and a point
+seen near a later frame t is often not detected in an earlier frame s, where it was farther and
+smaller. A label needs its point observed near both frames (``visibility_window``), so these points
+give no long-gap labels, and points whose track is short keep a depth fixed by a short baseline
+(the long-gap misses of docs/sfm.md, "Long gaps").
+
+:func:`complete_tracks` projects every point into each registered frame within ``window`` frames
+of its track's ends where the point is usable (in front, inside the eroded FOV, not occluded in
+that frame's sparse z-buffer: :func:`endomix.labels.sfm.labels.frame_view`) and has no
+observation. The track's reference patch (its middle observation, as in track refinement) is
+aligned there by the same affine ECC, started from the affine map the reconstruction predicts;
+an alignment that ends at or above ``min_ncc`` correlation, within ``max_shift_px`` of the
+projection and inside the FOV becomes a new observation. Bundle adjustment then runs with the
+longer tracks (``colmap.bundle_adjust``, which removes observations it cannot explain), so the
+points' depths come from the longer baselines, and the frames a point is labelled in are frames
+where its patch was found. It is COLMAP's track completion done photometrically instead of by
+keypoint matching, with the patch alignment of Pixel-Perfect SfM (Lindenberger et al., 2021).
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from endomix.labels.sfm import colmap
+from endomix.labels.sfm.colmap import SparseModel
+from endomix.labels.sfm.refine import (
+    RefineSettings,
+    _prepare,
+    affines_between,
+    align_patch,
+    reference_observations,
+    scaled_patch,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CompleteSettings:
+    """Where and how strictly tracks are completed (the ``complete_*`` fields of SfmConfig)."""
+
+    window: int = 10            # frames beyond a track's first and last observation that are searched
+    align: RefineSettings = RefineSettings(max_shift_px=3.0, min_ncc=0.85)
+
+
+@dataclass
+class CompletedTracks:
+    """The model with the new observations merged into its tracks (sorted by point, then frame),
+    not yet adjusted, and the stage's figures."""
+
+    model: SparseModel
+    stats: dict
+
+
+def candidates(model: SparseModel, mask: np.ndarray, cfg, window: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Per registered frame index: the points to look for there and their projections
+    ``(frame index, point ids, xy)``: usable in the frame (:func:`labels.frame_view` with ``cfg``),
+    not observed in it, and within ``window`` frames of the track's ends."""
+    from endomix.labels.sfm.labels import frame_view, observed_near
+
+    o = model.track_offsets
+    tf = model.track_frames
+    first = np.minimum.reduceat(tf, o[:-1]) if len(tf) else np.zeros(0, np.int64)
+    last = np.maximum.reduceat(tf, o[:-1]) if len(tf) else np.zeros(0, np.int64)
+    tp, n = model.track_point, len(model.points3D)
+    out = []
+    for i, fid in enumerate(model.frame_ids):
+        v = frame_view(model, i, mask, cfg)
+        near = (first - window <= fid) & (fid <= last + window)
+        ids = np.flatnonzero(v.usable & near & ~observed_near(tp, tf, n, int(fid), 0))
+        if len(ids):
+            out.append((i, ids, v.xy[ids]))
+    return out
+
+
+def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.ndarray, cfg,
+                    s: CompleteSettings) -> CompletedTracks:
+    """New observations of every point in the frames near its track (see the module docstring).
+
+    ``frames`` maps clip frame index -> RGB frame (the registered ones); ``mask`` is the eroded FOV
+    mask; ``cfg`` (an SfmConfig) gives the visibility and occlusion rules of :func:`candidates`.
+    Every alignment depends on its candidate alone and results are merged in order, so any thread
+    count gives the same bytes.
+    """
+    from endomix.progress import progress
+
+    a = s.align
+    todo = candidates(model, mask, cfg, s.window)
+    n_cand = int(sum(len(ids) for _, ids, _ in todo))
+    ref = reference_observations(model)
+    ref_frame = model.track_frames[ref]
+    ref_xy = model.track_xy[ref].astype(np.float64)
+    need = np.unique(np.concatenate([ids for _, ids, _ in todo])) if todo else np.zeros(0, np.int64)
+    gray = {int(f): _prepare(frames[int(f)], a) for f in model.frame_ids}
+    S = a.patch_px
+    patches = {int(p): cv2.getRectSubPix(gray[int(ref_frame[p])], (S, S), (float(ref_xy[p, 0]), float(ref_xy[p, 1])))
+               for p in need}
+    h, w = mask.shape
+
+    def frame_job(job: tuple[int, np.ndarray, np.ndarray]) -> list[tuple[int, int, float, float]]:
+        i, ids, xy = job
+        fid = int(model.frame_ids[i])
+        src = np.searchsorted(model.frame_ids, ref_frame[ids])
+        A = affines_between(model, ids, src, np.full(len(ids), i), a.neighbours)
+        found = []
+        for k, p in enumerate(ids):
+            r = align_patch(patches[int(p)], gray[fid], A[k], xy[k], a)
+            if r is None:
+                continue
+            new, cc = r
+            if cc < a.min_ncc or not np.all(np.isfinite(new)) or np.hypot(*(new - xy[k])) > a.max_shift_px:
+                continue
+            ix, iy = int(round(float(new[0]))), int(round(float(new[1])))
+            if 0 <= iy < h and 0 <= ix < w and mask[iy, ix]:
+                found.append((int(p), fid, float(new[0]), float(new[1])))
+        return found
+
+    with ThreadPoolExecutor(max(1, a.threads)) as ex:
+        found = [x for part in progress(ex.map(frame_job, todo), desc="complete tracks", total=len(todo))
+                 for x in part]
+    add_p = np.array([f[0] for f in found], np.int64)
+    add_f = np.array([f[1] for f in found], np.int64)
+    add_xy = np.array([f[2:] for f in found], np.float64).reshape(-1, 2)
+    pts = np.concatenate([model.track_point, add_p])
+    frs = np.concatenate([model.track_frames, add_f])
+    xys = np.concatenate([model.track_xy.astype(np.float64), add_xy])
+    order = np.lexsort((frs, pts))
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(pts, minlength=len(model.points3D)))]).astype(np.int64)
+    out = replace(model, track_offsets=offsets, track_frames=frs[order].astype(np.int64),
+                  track_xy=xys[order].astype(np.float32))
+    stats = {"candidates": n_cand, "added": int(len(found)),
+             "observations_before": int(len(model.track_frames)), "observations_after": int(len(out.track_frames))}
+    log.info("track completion: %d of %d candidate observations found (%d -> %d observations)",
+             len(found), n_cand, stats["observations_before"], stats["observations_after"])
+    return CompletedTracks(out, stats)
+
+
+def complete_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray, cfg, fixed_intrinsics: bool,
+                   export_dir=None) -> tuple[SparseModel, dict]:
+    """The ``complete_tracks`` stage of build-sfm: complete every track, then bundle-adjust the model
+    with the new observations (``colmap.bundle_adjust``: observations beyond
+    ``refine_ba_max_error_px`` removed). ``frames`` are indexed by clip frame index, ``mask`` is the
+    eroded FOV mask, ``cfg`` an SfmConfig. Returns the adjusted model and the stage's figures."""
+    patch = scaled_patch(cfg.refine_patch_px, max(model.width, model.height))
+    s = CompleteSettings(window=cfg.complete_window,
+                         align=RefineSettings(patch_px=patch, max_shift_px=cfg.complete_max_shift_px,
+                                              min_ncc=cfg.complete_min_ncc, threads=cfg.label_threads))
+    res = complete_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, cfg, s)
+    out = colmap.bundle_adjust(res.model, res.model.track_xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
+                               export_dir=export_dir, frames=frames)
+    stats = {**res.stats, "observations_kept": int(len(out.track_frames)),
+             "points_before": int(len(model.points3D)), "points_after": int(len(out.points3D)),
+             "reprojection_error_before": float(model.mean_reprojection_error),
+             "reprojection_error_after": float(out.mean_reprojection_error)}
+    return out, stats

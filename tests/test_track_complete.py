@@ -1,0 +1,110 @@
+"""Track completion (complete.py; docs/sfm.md "Track completion"): on the simulator, the observations it
+adds mark the right surface point, and the labels grow at long gaps at no cost in accuracy."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from endomix.errors import InputError
+from endomix.labels.sfm.config import SfmConfig
+
+
+def test_complete_settings_are_validated():
+    with pytest.raises(InputError, match="complete_window"):
+        SfmConfig(complete_window=0).validate()
+    with pytest.raises(InputError, match="complete_min_ncc"):
+        SfmConfig(complete_min_ncc=1.5).validate()
+    SfmConfig(complete_tracks=False).validate()
+
+
+def _gt_target_errors(sim, model, frame_pairs: np.ndarray, xy_t: np.ndarray) -> np.ndarray:
+    """|xy_t - ground-truth transfer of the track's reference observation|, for (point, frame) rows."""
+    from endomix.geometry import backproject, bilinear_sample, project, relative_pose, transform
+    from endomix.labels.sfm.refine import reference_observations
+
+    K = np.loadtxt(sim / "K.txt")
+    depth = np.load(sim / "depth.npy")
+    T = np.load(sim / "cam_from_world.npy")
+    ref = reference_observations(model)
+    out = np.full(len(frame_pairs), np.nan)
+    for k, (p, f) in enumerate(frame_pairs):
+        r = ref[p]
+        fr, x = int(model.track_frames[r]), model.track_xy[r:r + 1].astype(np.float64)
+        z = bilinear_sample(depth[fr], x)
+        if np.isfinite(z).all() and z[0] > 0:
+            t, _ = project(transform(relative_pose(T[fr], T[int(f)]), backproject(x, z, K)), K)
+            out[k] = np.hypot(*(t[0] - xy_t[k]))
+    return out
+
+
+def test_completion_adds_true_observations_and_long_gap_labels(sim24):
+    """24-frame 160 px simulated colon, mapped and refined: completion adds observations that agree
+    with the ground truth, the same ones in 1 and 2 threads, and with the stricter label checks it
+    allows, the labels at gaps >= 10 are as many and more accurate."""
+    from endomix.geometry import erode_mask
+    from endomix.labels.sfm.colmap import parse_camera, reconstruct
+    from endomix.labels.sfm.complete import CompleteSettings, complete_model, complete_tracks
+    from endomix.labels.sfm.matchers import make_matcher, match_clip
+    from endomix.labels.sfm.pairs import sfm_pairs
+    from endomix.labels.sfm.refine import RefineSettings, refine_model, scaled_patch
+    from tests.test_sfm_speed import _label_errors
+
+    sim, frames, mask = sim24
+    cfg = SfmConfig(matcher="sift", max_gap=20, long_gap_step=3, init_focal_factor=0.35)
+    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
+    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
+                       cfg.mask_erode_px)
+    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160), cfg, 0)
+    eroded = erode_mask(mask, cfg.mask_erode_px)
+    refined, _ = refine_model(model, frames, eroded, cfg, False)
+    by_frame = {int(f): frames[int(f)] for f in refined.frame_ids}
+    runs = [complete_tracks(refined, by_frame, eroded, cfg, CompleteSettings(
+        window=cfg.complete_window, align=RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, 160),
+                                                         max_shift_px=cfg.complete_max_shift_px,
+                                                         min_ncc=cfg.complete_min_ncc, threads=t)))
+            for t in (1, 2)]
+    one, two = runs
+    assert np.array_equal(one.model.track_xy, two.model.track_xy)
+    assert np.array_equal(one.model.track_frames, two.model.track_frames)
+    st = one.stats
+    assert st["added"] > 0.2 * st["observations_before"], st
+    assert st["observations_after"] == st["observations_before"] + st["added"]
+    # tracks stay sorted by frame and keep every original observation
+    m = one.model
+    assert np.all(np.diff(m.track_offsets) >= np.diff(refined.track_offsets))
+    tp = m.track_point
+    assert np.all((np.diff(m.track_frames) >= 0) | (np.diff(tp) != 0))
+    dup = lambda mm: int(np.sum((np.diff(mm.track_frames) == 0) & (np.diff(mm.track_point) == 0)))  # noqa: E731
+    assert dup(m) == dup(refined), (dup(m), dup(refined))  # nothing added where the point was observed
+    # the added observations: where the original ones were not, against the ground truth
+    new = np.ones(len(m.track_frames), bool)
+    key = tp.astype(np.int64) * 1000 + m.track_frames
+    new[np.isin(key, refined.track_point.astype(np.int64) * 1000 + refined.track_frames)] = False
+    e_new = _gt_target_errors(sim, refined, np.stack([tp[new], m.track_frames[new]], 1), m.track_xy[new])
+    e_new = e_new[np.isfinite(e_new)]
+    assert len(e_new) > 500, len(e_new)
+    # measured: median 0.32 px, 98.5% within 3 px
+    assert np.median(e_new) < 0.5 and np.mean(e_new <= 3) > 0.97, (np.median(e_new), np.mean(e_new <= 3))
+    completed, stats = complete_model(refined, frames, eroded, cfg, False)
+    assert stats["observations_kept"] > stats["observations_before"], stats
+    assert len(completed.frame_ids) == len(refined.frame_ids)
+    # before: refinement alone with the label checks it had (sfm_fast.toml); after: the defaults
+    before = replace(cfg, affine_check_px=1.5, occlusion_min_count=2)
+    e0, _ = _label_errors(sim, refined, mask, before)
+    e1, _ = _label_errors(sim, completed, mask, cfg)
+    long0, long1 = _long_gap_labels(refined, eroded, before), _long_gap_labels(completed, eroded, cfg)
+    # measured on this 24-frame 160 px clip: labels at gaps >= 10 18320 -> 18882, within 3 px
+    # 99.22% -> 99.46% (the 150-frame 384 px clips of docs/sfm.md gain 1.6x at gaps 11-20)
+    assert long1 > 0.97 * long0, (long0, long1)
+    assert np.mean(e1 <= 3) > np.mean(e0 <= 3) + 0.001, (np.mean(e0 <= 3), np.mean(e1 <= 3))
+
+
+def _long_gap_labels(model, eroded, cfg, min_gap: int = 10) -> int:
+    from endomix.labels.sfm.labels import label_model
+
+    lab = label_model(model, eroded, cfg, seed=0)
+    gaps = model.frame_ids[lab.pairs[:, 1]] - model.frame_ids[lab.pairs[:, 0]]
+    return int(sum(len(c) for c, g in zip(lab.correspondences, gaps, strict=True) if g >= min_gap))
