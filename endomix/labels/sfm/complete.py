@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 class CompleteSettings:
     """Where and how strictly tracks are completed (the ``complete_*`` fields of SfmConfig)."""
 
-    window: int = 10            # frames beyond a track's first and last observation that are searched
+    window: int = 20            # frames beyond a track's first and last observation that are searched
     align: RefineSettings = RefineSettings(max_shift_px=3.0, min_ncc=0.85)
 
 
