@@ -12,8 +12,9 @@ frame as the source) a 3D point becomes a correspondence when it is
    ``+- occlusion_window`` of the frame, projected into it) holds fewer than ``occlusion_min_count``
    points within ``occlusion_radius_px`` pixels (at 384 px, scaled with the clip's larger side:
    :func:`occlusion_radius`) that are nearer by more than ``occlusion_margin``
-   (relative z-depth). Counting, rather than taking the single nearest depth, keeps one badly
-   triangulated point from hiding a whole neighbourhood;
+   (relative z-depth). One is enough by default since track completion made the z-buffer dense
+   and photometrically checked; counting 2 or more keeps one badly triangulated point from hiding a
+   whole neighbourhood (the default before, and in pipelines/sfm_fast.toml);
 4. an inlier of a strict fundamental-matrix RANSAC (``ransac_px`` <= 1 px, seeded) on the pair,
    run on the undistorted (pinhole) projections, where the epipolar model is exact for every camera
    model;
