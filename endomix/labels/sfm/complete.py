@@ -36,8 +36,10 @@ from endomix.labels.sfm.refine import (
     _prepare,
     affines_between,
     align_patch,
+    point_neighbours,
     reference_observations,
     scaled_patch,
+    trusted,
 )
 
 log = logging.getLogger(__name__)
@@ -103,24 +105,18 @@ def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.
     S = a.patch_px
     patches = {int(p): cv2.getRectSubPix(gray[int(ref_frame[p])], (S, S), (float(ref_xy[p, 0]), float(ref_xy[p, 1])))
                for p in need}
-    h, w = mask.shape
+    neighbours = point_neighbours(model, a.neighbours) if len(model.points3D) >= 4 else None
 
     def frame_job(job: tuple[int, np.ndarray, np.ndarray]) -> list[tuple[int, int, float, float]]:
         i, ids, xy = job
         fid = int(model.frame_ids[i])
         src = np.searchsorted(model.frame_ids, ref_frame[ids])
-        A = affines_between(model, ids, src, np.full(len(ids), i), a.neighbours)
+        A = affines_between(model, ids, src, np.full(len(ids), i), a.neighbours, neighbours)
         found = []
         for k, p in enumerate(ids):
             r = align_patch(patches[int(p)], gray[fid], A[k], xy[k], a)
-            if r is None:
-                continue
-            new, cc = r
-            if cc < a.min_ncc or not np.all(np.isfinite(new)) or np.hypot(*(new - xy[k])) > a.max_shift_px:
-                continue
-            ix, iy = int(round(float(new[0]))), int(round(float(new[1])))
-            if 0 <= iy < h and 0 <= ix < w and mask[iy, ix]:
-                found.append((int(p), fid, float(new[0]), float(new[1])))
+            if r is not None and trusted(r[0], r[1], xy[k], a, mask):
+                found.append((int(p), fid, float(r[0][0]), float(r[0][1])))
         return found
 
     with ThreadPoolExecutor(max(1, a.threads)) as ex:

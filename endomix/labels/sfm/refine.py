@@ -57,6 +57,11 @@ def reference_observations(model: SparseModel) -> np.ndarray:
     return o[:-1] + (o[1:] - o[:-1]) // 2
 
 
+def point_neighbours(model: SparseModel, k: int) -> np.ndarray:
+    """(P, k+1) every 3D point and its ``k`` nearest 3D neighbours (fewer when the model is small)."""
+    return cKDTree(model.points3D).query(model.points3D, k=min(k, len(model.points3D) - 1) + 1)[1]
+
+
 def predicted_affines(model: SparseModel, ref: np.ndarray, k: int) -> np.ndarray:
     """(L,2,2) the linear part of the map from the reference frame to each observation's frame near
     the point (:func:`affines_between` for every observation of ``model.track_xy``)."""
@@ -64,7 +69,8 @@ def predicted_affines(model: SparseModel, ref: np.ndarray, k: int) -> np.ndarray
     return affines_between(model, model.track_point, fi[ref][model.track_point], fi, k)
 
 
-def affines_between(model: SparseModel, points: np.ndarray, src: np.ndarray, dst: np.ndarray, k: int) -> np.ndarray:
+def affines_between(model: SparseModel, points: np.ndarray, src: np.ndarray, dst: np.ndarray, k: int,
+                    neighbours: np.ndarray | None = None) -> np.ndarray:
     """(N,2,2) the linear part of the map from registered frame ``src[i]`` to ``dst[i]`` near point
     ``points[i]``, fitted (least squares) to the projections of the point and its ``k`` nearest 3D
     neighbours; the identity where the fit is degenerate or flips or collapses the patch."""
@@ -73,9 +79,10 @@ def affines_between(model: SparseModel, points: np.ndarray, src: np.ndarray, dst
     A = np.tile(np.eye(2), (N, 1, 1))
     if n < 4 or N == 0:
         return A
-    k = min(k, n - 1)
-    _, nb = cKDTree(model.points3D).query(model.points3D[np.unique(points)], k=k + 1)
-    nb = nb[np.searchsorted(np.unique(points), points)]
+    if neighbours is None:
+        neighbours = point_neighbours(model, k)
+    nb = neighbours[points]
+    k = nb.shape[1] - 1
     # project point + neighbours into every frame that needs them, one frame at a time
     proj = np.full((N, k + 1, 2), np.nan)
     proj_src = np.full((N, k + 1, 2), np.nan)
@@ -131,6 +138,15 @@ def align_patch(template: np.ndarray, image: np.ndarray, A: np.ndarray, x0: np.n
         return None
     xy = warp[:, :2].astype(np.float64) @ np.array([c, c]) + warp[:, 2] + np.array([xi - r, yi - r])
     return xy, float(cc)
+
+
+def trusted(new: np.ndarray, cc: float, x0: np.ndarray, s: RefineSettings, mask: np.ndarray) -> bool:
+    """Whether an alignment of ``x0`` to ``new`` with final correlation ``cc`` is kept: correlation at
+    least ``s.min_ncc``, moved at most ``s.max_shift_px``, finite and inside the (eroded) FOV ``mask``."""
+    if cc < s.min_ncc or not np.all(np.isfinite(new)) or float(np.hypot(*(new - x0))) > s.max_shift_px:
+        return False
+    ix, iy = int(round(float(new[0]))), int(round(float(new[1])))
+    return bool(0 <= iy < mask.shape[0] and 0 <= ix < mask.shape[1] and mask[iy, ix])
 
 
 @dataclass
@@ -190,14 +206,10 @@ def refine_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.nd
                 continue
             new, cc = out
             ncc[i] = cc
+            if not trusted(new, cc, xy[i], s, mask):
+                failed += 1
+                continue
             d = float(np.hypot(*(new - xy[i])))
-            if cc < s.min_ncc or d > s.max_shift_px or not np.all(np.isfinite(new)):
-                failed += 1
-                continue
-            ix, iy = int(round(new[0])), int(round(new[1]))
-            if not (0 <= iy < mask.shape[0] and 0 <= ix < mask.shape[1] and mask[iy, ix]):
-                failed += 1
-                continue
             xy[i] = new
             moved[i] = True
             shifts.append(d)
