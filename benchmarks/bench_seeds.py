@@ -80,7 +80,8 @@ def prepare(name: str, work: Path, frames: int, size: int, seeds: dict[str, int]
 class _Seconds(logging.Handler):
     """Collects the per-stage seconds build-sfm logs for each clip."""
 
-    pattern = re.compile(r"load ([\d.]+) s, matching ([\d.]+) s, mapping ([\d.]+) s, labelling ([\d.]+) s")
+    pattern = re.compile(r"load ([\d.]+) s, matching ([\d.]+) s, mapping ([\d.]+) s, "
+                         r"(?:refinement ([\d.]+) s, completion ([\d.]+) s, )?labelling ([\d.]+) s")
 
     def __init__(self) -> None:
         super().__init__(logging.INFO)
@@ -91,8 +92,9 @@ class _Seconds(logging.Handler):
         msg = record.getMessage()
         m = self.pattern.search(msg)
         if m:
-            self.seconds = dict(zip(("load", "matching", "mapping", "labelling"), map(float, m.groups()),
-                                    strict=True))
+            v = [float(x or 0) for x in m.groups()]
+            # "mapping" here is the whole SfM: mapping, track refinement and completion
+            self.seconds = {"load": v[0], "matching": v[1], "mapping": v[2] + v[3] + v[4], "labelling": v[5]}
         if "seed matcher" in msg:
             self.choice = msg.split("seed matcher", 1)[1].strip(": ")
 

@@ -38,7 +38,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from childrun import run_endomix  # noqa: E402
 
-STAGE_LINE = re.compile(r": load ([\d.]+) s, matching ([\d.]+) s, mapping ([\d.]+) s, labelling ([\d.]+) s")
+STAGE_LINE = re.compile(r": load ([\d.]+) s, matching ([\d.]+) s, mapping ([\d.]+) s, "
+                        r"(?:refinement ([\d.]+) s, completion ([\d.]+) s, )?labelling ([\d.]+) s")
+STAGES = ("load", "matching", "mapping", "refinement", "completion", "labelling")
 CONFIGS = {
     "w1": ["--workers", "1"],
     "w2": ["--workers", "2"],
@@ -69,13 +71,13 @@ def build(clips: list[Path], out: Path, flags: list[str]) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     wall, usage, log = run_endomix(["build-sfm", *map(str, clips), "--out", str(out), "--matcher", "sift", *flags])
     # per clip, as reconstruct_clip logs it in the process that maps the clip
-    stages = [tuple(map(float, m)) for m in STAGE_LINE.findall(log)]
+    stages = [tuple(float(x or 0) for x in m) for m in STAGE_LINE.findall(log)]
     man = json.loads((out / "manifest.json").read_text())
     return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "peak_rss_mb": usage.ru_maxrss / 1024,
             "clips": man["totals"]["clips"], "pairs": man["totals"]["pairs"],
             "sha256": [s["sha256"] for s in man["shards"]],
             "stage_s": {k: float(sum(st[j] for st in stages))
-                        for j, k in enumerate(("load", "matching", "mapping", "labelling"))} if stages else {}}
+                        for j, k in enumerate(STAGES)} if stages else {}}
 
 
 def main() -> None:

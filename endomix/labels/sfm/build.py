@@ -272,10 +272,12 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
     refinement = completion = None
     # a camera held fixed in mapping (given, at the prior, the video's shared one) stays fixed
     fixed = intrinsics["status"] in FIXED
+    t_map = time.perf_counter()
     if cfg.refine_tracks:
         from endomix.labels.sfm.refine import refine_model
 
         model, refinement = refine_model(model, frames, eroded, cfg, fixed, export_dir)
+    t_ref = time.perf_counter()
     if cfg.complete_tracks:
         from endomix.labels.sfm.complete import complete_model
 
@@ -287,7 +289,8 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         raise InputError(f"SfM registered {n_reg} frames but no pair kept >= {cfg.min_corr_per_pair} "
                          "correspondences after the visibility, occlusion and RANSAC checks")
     # Timings and cache hits are logged, never stored: the shard's bytes depend on the inputs only.
-    seconds = {**p.seconds, "mapping": t3 - t2, "labelling": t4 - t3}
+    seconds = {**p.seconds, "mapping": t_map - t2, "refinement": t_ref - t_map, "completion": t3 - t_ref,
+               "labelling": t4 - t3}
     log.info("%s: %s; cache hits %s", clip.clip_id, ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items()),
              cache.hits if cache is not None else "-")
     quality = {

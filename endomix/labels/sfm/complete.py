@@ -23,23 +23,22 @@ keypoint matching, with the patch alignment of Pixel-Perfect SfM (Lindenberger e
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 
 from endomix.labels.sfm import colmap
+from endomix.labels.sfm.align import AlignSettings, align_many
 from endomix.labels.sfm.colmap import SparseModel
 from endomix.labels.sfm.refine import (
     RefineSettings,
     _prepare,
     affines_between,
-    align_patch,
     point_neighbours,
     reference_observations,
+    reference_patches,
     scaled_patch,
-    trusted,
+    trusted_many,
 )
 
 log = logging.getLogger(__name__)
@@ -89,42 +88,34 @@ def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.
 
     ``frames`` maps clip frame index -> RGB frame (the registered ones); ``mask`` is the eroded FOV
     mask; ``cfg`` (an SfmConfig) gives the visibility and occlusion rules of :func:`candidates`.
-    Every alignment depends on its candidate alone and results are merged in order, so any thread
-    count gives the same bytes.
+    Every alignment depends on its candidate alone (the batched aligner, ``align.align_many``) and
+    results are merged in order, so any thread count gives the same bytes.
     """
-    from endomix.progress import progress
-
     a = s.align
     todo = candidates(model, mask, cfg, s.window)
     n_cand = int(sum(len(ids) for _, ids, _ in todo))
     ref = reference_observations(model)
     ref_frame = model.track_frames[ref]
     ref_xy = model.track_xy[ref].astype(np.float64)
-    need = np.unique(np.concatenate([ids for _, ids, _ in todo])) if todo else np.zeros(0, np.int64)
     gray = {int(f): _prepare(frames[int(f)], a) for f in model.frame_ids}
-    S = a.patch_px
-    patches = {int(p): cv2.getRectSubPix(gray[int(ref_frame[p])], (S, S), (float(ref_xy[p, 0]), float(ref_xy[p, 1])))
-               for p in need}
+    patches = reference_patches(gray, ref_frame, ref_xy, a.patch_px)
     neighbours = point_neighbours(model, a.neighbours) if len(model.points3D) >= 4 else None
-
-    def frame_job(job: tuple[int, np.ndarray, np.ndarray]) -> list[tuple[int, int, float, float]]:
-        i, ids, xy = job
-        fid = int(model.frame_ids[i])
-        src = np.searchsorted(model.frame_ids, ref_frame[ids])
-        A = affines_between(model, ids, src, np.full(len(ids), i), a.neighbours, neighbours)
-        found = []
-        for k, p in enumerate(ids):
-            r = align_patch(patches[int(p)], gray[fid], A[k], xy[k], a)
-            if r is not None and trusted(r[0], r[1], xy[k], a, mask):
-                found.append((int(p), fid, float(r[0][0]), float(r[0][1])))
-        return found
-
-    with ThreadPoolExecutor(max(1, a.threads)) as ex:
-        found = [x for part in progress(ex.map(frame_job, todo), desc="complete tracks", total=len(todo))
-                 for x in part]
-    add_p = np.array([f[0] for f in found], np.int64)
-    add_f = np.array([f[1] for f in found], np.int64)
-    add_xy = np.array([f[2:] for f in found], np.float64).reshape(-1, 2)
+    if todo:
+        pid = np.concatenate([ids for _, ids, _ in todo])
+        fi = np.concatenate([np.full(len(ids), i) for i, ids, _ in todo])
+        x0 = np.concatenate([xy for _, _, xy in todo]).astype(np.float64)
+        A = affines_between(model, pid, np.searchsorted(model.frame_ids, ref_frame[pid]), fi, a.neighbours,
+                            neighbours)
+        fid = model.frame_ids[fi]
+        new, cc = align_many(patches, pid, fid, A, x0, gray,
+                             AlignSettings(iterations=a.iterations, max_shift_px=a.max_shift_px), a.device,
+                             a.threads, desc="complete tracks")
+        ok = trusted_many(new, cc, x0, a, mask)
+    else:
+        pid = fid = np.zeros(0, np.int64)
+        new = np.zeros((0, 2))
+        ok = np.zeros(0, bool)
+    add_p, add_f, add_xy = pid[ok].astype(np.int64), fid[ok].astype(np.int64), new[ok]
     pts = np.concatenate([model.track_point, add_p])
     frs = np.concatenate([model.track_frames, add_f])
     xys = np.concatenate([model.track_xy.astype(np.float64), add_xy])
@@ -132,10 +123,10 @@ def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.
     offsets = np.concatenate([[0], np.cumsum(np.bincount(pts, minlength=len(model.points3D)))]).astype(np.int64)
     out = replace(model, track_offsets=offsets, track_frames=frs[order].astype(np.int64),
                   track_xy=xys[order].astype(np.float32))
-    stats = {"candidates": n_cand, "added": int(len(found)),
+    stats = {"candidates": n_cand, "added": int(len(add_p)),
              "observations_before": int(len(model.track_frames)), "observations_after": int(len(out.track_frames))}
     log.info("track completion: %d of %d candidate observations found (%d -> %d observations)",
-             len(found), n_cand, stats["observations_before"], stats["observations_after"])
+             len(add_p), n_cand, stats["observations_before"], stats["observations_after"])
     return CompletedTracks(out, stats)
 
 
@@ -148,7 +139,8 @@ def complete_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarra
     patch = scaled_patch(cfg.refine_patch_px, max(model.width, model.height))
     s = CompleteSettings(window=cfg.complete_window,
                          align=RefineSettings(patch_px=patch, max_shift_px=cfg.complete_max_shift_px,
-                                              min_ncc=cfg.complete_min_ncc, threads=cfg.label_threads))
+                                              min_ncc=cfg.complete_min_ncc, threads=cfg.label_threads,
+                                              device=cfg.device))
     res = complete_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, cfg, s)
     out = colmap.bundle_adjust(res.model, res.model.track_xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
                                export_dir=export_dir, frames=frames)

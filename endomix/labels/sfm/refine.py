@@ -23,7 +23,6 @@ et al., 2021). The caller re-runs bundle adjustment with the refined observation
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -32,6 +31,7 @@ from scipy.spatial import cKDTree
 
 from endomix.geometry import transform
 from endomix.labels.sfm import colmap
+from endomix.labels.sfm.align import AlignSettings, align_many
 from endomix.labels.sfm.colmap import SparseModel
 
 log = logging.getLogger(__name__)
@@ -48,6 +48,7 @@ class RefineSettings:
     iterations: int = 50
     blur_sigma: float = 1.0     # Gaussian blur of the frames before aligning (noise, aliasing)
     threads: int = 2            # alignments run in this many threads (same result as 1)
+    device: str = "auto"        # the batched aligner's torch device: "auto" is CUDA when present
 
 
 def reference_observations(model: SparseModel) -> np.ndarray:
@@ -140,13 +141,37 @@ def align_patch(template: np.ndarray, image: np.ndarray, A: np.ndarray, x0: np.n
     return xy, float(cc)
 
 
+def trusted_many(new: np.ndarray, cc: np.ndarray, x0: np.ndarray, s: RefineSettings,
+                 mask: np.ndarray) -> np.ndarray:
+    """(N,) whether each alignment of ``x0`` to ``new`` with final correlation ``cc`` is kept:
+    correlation at least ``s.min_ncc``, moved at most ``s.max_shift_px``, finite and inside the
+    (eroded) FOV ``mask``. The one acceptance rule of refinement and completion."""
+    new = np.asarray(new, np.float64).reshape(-1, 2)
+    cc = np.asarray(cc, np.float64).reshape(-1)
+    x0 = np.asarray(x0, np.float64).reshape(-1, 2)
+    fin = np.isfinite(new).all(axis=1) & np.isfinite(cc)
+    ok = fin & (np.where(fin, cc, -np.inf) >= s.min_ncc)
+    ok &= np.hypot(*(np.where(fin[:, None], new, x0) - x0).T) <= s.max_shift_px
+    ix = np.rint(np.where(fin, new[:, 0], -1)).astype(np.int64)
+    iy = np.rint(np.where(fin, new[:, 1], -1)).astype(np.int64)
+    inside = (0 <= iy) & (iy < mask.shape[0]) & (0 <= ix) & (ix < mask.shape[1])
+    ok &= inside
+    ok[ok] = mask[iy[ok], ix[ok]] > 0
+    return ok
+
+
 def trusted(new: np.ndarray, cc: float, x0: np.ndarray, s: RefineSettings, mask: np.ndarray) -> bool:
-    """Whether an alignment of ``x0`` to ``new`` with final correlation ``cc`` is kept: correlation at
-    least ``s.min_ncc``, moved at most ``s.max_shift_px``, finite and inside the (eroded) FOV ``mask``."""
-    if cc < s.min_ncc or not np.all(np.isfinite(new)) or float(np.hypot(*(new - x0))) > s.max_shift_px:
-        return False
-    ix, iy = int(round(float(new[0]))), int(round(float(new[1])))
-    return bool(0 <= iy < mask.shape[0] and 0 <= ix < mask.shape[1] and mask[iy, ix])
+    """:func:`trusted_many` for one alignment."""
+    return bool(trusted_many(new, np.array([cc]), x0, s, mask)[0])
+
+
+def reference_patches(gray: dict[int, np.ndarray], frames: np.ndarray, xy: np.ndarray, S: int) -> np.ndarray:
+    """(N,S,S) float32: the patch of side ``S`` centred at ``xy[k]`` in ``gray[frames[k]]`` (bilinear,
+    ``cv2.getRectSubPix``)."""
+    out = np.empty((len(xy), S, S), np.float32)
+    for k in range(len(xy)):
+        out[k] = cv2.getRectSubPix(gray[int(frames[k])], (S, S), (float(xy[k, 0]), float(xy[k, 1])))
+    return out
 
 
 @dataclass
@@ -167,8 +192,6 @@ def refine_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.nd
     ``frames`` maps clip frame index -> RGB frame (the registered ones); ``mask`` is the (eroded)
     FOV mask: a refined observation must stay inside it.
     """
-    from endomix.progress import progress
-
     if s.patch_px < 5 or s.patch_px % 2 == 0:
         raise ValueError(f"refine patch_px must be odd and >= 5, got {s.patch_px}")
     xy = model.track_xy.astype(np.float64).copy()
@@ -183,37 +206,18 @@ def refine_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.nd
     moved = np.zeros(L, bool)
     ncc = np.full(L, np.nan, np.float32)  # final correlation of each alignment (NaN: none)
     ncc[ref] = 1.0
-    failed = 0
-    shifts = []
     S = s.patch_px
     # each reference patch cut once, from the unrefined positions (references are never moved)
-    patches = {int(p): cv2.getRectSubPix(gray[int(model.track_frames[ref[p]])], (S, S),
-                                         (float(xy[ref[p], 0]), float(xy[ref[p], 1])))
-               for p in np.unique(tp[todo])}
-
-    def align_block(block: np.ndarray) -> list:
-        return [align_patch(patches[int(tp[i])], gray[int(model.track_frames[i])], A[i], xy[i], s) for i in block]
-
-    # Every alignment depends on its observation alone and the results are applied in order, so
-    # any thread count gives the same bytes; OpenCV releases the GIL inside ECC.
-    blocks = [todo[k:k + 1024] for k in range(0, len(todo), 1024)]
-    with ThreadPoolExecutor(max(1, s.threads)) as ex:
-        found = list(progress(ex.map(align_block, blocks), desc="refine tracks", total=len(blocks)))
-    for block, outs in zip(blocks, found, strict=True):
-        for i, out in zip(block, outs, strict=True):
-            if out is None:
-                failed += 1
-                continue
-            new, cc = out
-            ncc[i] = cc
-            if not trusted(new, cc, xy[i], s, mask):
-                failed += 1
-                continue
-            d = float(np.hypot(*(new - xy[i])))
-            xy[i] = new
-            moved[i] = True
-            shifts.append(d)
-    sh = np.asarray(shifts)
+    patches = reference_patches(gray, model.track_frames[ref], xy[ref], S)
+    new, cc = align_many(patches, tp[todo], model.track_frames[todo], A[todo], xy[todo], gray,
+                         AlignSettings(iterations=s.iterations, max_shift_px=s.max_shift_px), s.device,
+                         s.threads, desc="refine tracks")
+    ncc[todo] = np.where(np.isfinite(cc), cc, np.nan)
+    ok = trusted_many(new, cc, xy[todo], s, mask)
+    sh = np.hypot(*(new[ok] - xy[todo][ok]).T)
+    xy[todo[ok]] = new[ok]
+    moved[todo[ok]] = True
+    failed = int((~ok).sum())
     stats = {"observations": int(L), "references": int(len(ref)), "refined": int(moved.sum()),
              "kept_original": int(failed),
              "shift_median_px": float(np.median(sh)) if len(sh) else 0.0,
@@ -239,7 +243,7 @@ def refine_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray,
     is the eroded FOV mask, ``cfg`` an SfmConfig. Returns the adjusted model and the stage's figures."""
     s = RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, max(model.width, model.height)),
                        max_shift_px=cfg.refine_max_shift_px, min_ncc=cfg.refine_min_ncc,
-                       threads=cfg.label_threads)
+                       threads=cfg.label_threads, device=cfg.device)
     res = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, s)
     out = colmap.bundle_adjust(model, res.xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
                                export_dir=export_dir, frames=frames)
