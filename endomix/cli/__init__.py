@@ -56,6 +56,7 @@ _COMMAND_MODULES = [
     "stats",
     "verify",
     "audit",
+    "export",
     "train",
     "import_weights",
     "match",
