@@ -53,6 +53,7 @@ _COMMAND_MODULES = [
     "build_synthetic",
     "build_depth",
     "build_sfm",
+    "build_mix",
     "stats",
     "verify",
     "audit",
