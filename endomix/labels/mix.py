@@ -347,7 +347,8 @@ def build_mix(mix_file: str | Path, out: str | Path, executor: ExecutorConfig | 
     if only:
         unknown = sorted(set(only) - {s.domain for s in sources})
         if unknown:
-            raise InputError(f"--only {unknown[0]}: no such domain in {mix.path.name} ({', '.join(s.domain for s in sources)})")
+            names = ", ".join(s.domain for s in sources)
+            raise InputError(f"--only {unknown[0]}: no such domain in {mix.path.name} ({names})")
         sources = [s for s in sources if s.domain in only]
     out = Path(out)
     if out.exists() and not out.is_dir():
