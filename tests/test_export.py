@@ -143,11 +143,10 @@ def test_export_ddl_values_are_the_model(sfm_dataset, tmp_path):
     assert sorted(p.name for p in folder.glob("0*.jpg")) == [f"{n:08d}.jpg" for n in numbers]
     img = cv2.imread(str(folder / f"{numbers[0]:08d}.jpg"))
     assert img.shape == (128, 128, 3)
-    # K: the pinhole camera, the principal point in COLMAP's convention (ours + 0.5)
-    K = model.K.copy()
+    # K: the pinhole camera, pixel centres at integer coordinates (the authors' code rounds projections)
     assert model.camera_model == "PINHOLE" and not model.dist.size
-    np.testing.assert_allclose(d["K"] - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]), K, atol=1e-5)
-    np.testing.assert_allclose(d["K"][:2, 2] - 0.5, np.loadtxt(sfm_dataset[2] / "K.txt")[:2, 2], atol=1e-5)
+    np.testing.assert_allclose(d["K"], model.K, atol=1e-5)
+    np.testing.assert_allclose(d["K"], np.loadtxt(sfm_dataset[2] / "K.txt"), atol=1e-5)
     # poses: camera-to-world, the inverse of the model's cam_from_world
     assert len(d["cam_to_world"]) == len(model.frame_ids)
     np.testing.assert_allclose(d["cam_to_world"], np.linalg.inv(model.cam_from_world), atol=2e-6)
@@ -168,7 +167,7 @@ def test_export_ddl_values_are_the_model(sfm_dataset, tmp_path):
         ref, _ = project(model.points3D @ M[:3, :3].T + M[:3, 3], model.camera_model, model.K, model.dist)
         seen = (xc[:, 2] > 0) & (np.abs(ref - 64).max(1) < 64)  # in front, inside the frame
         assert seen.sum() > 50
-        np.testing.assert_allclose(uv[seen, :2] - 0.5, ref[seen], atol=1e-3)  # COLMAP's +0.5 off again
+        np.testing.assert_allclose(uv[seen, :2], ref[seen], atol=1e-3)
     # the FOV mask: 255 inside, the clip's own
     fov = cv2.imread(str(dataset.parent / "clips" / "sim_c0000" / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
     assert set(np.unique(d["mask"])) <= {0, 255}

@@ -33,10 +33,10 @@ log = logging.getLogger(__name__)
 FORMATS = ("ddl", "colmap", "hloc")
 INDEX_NAME = "export.json"
 CLIP_INFO = "endomix_export.json"
-# camera_intrinsics_per_view holds COLMAP's parameters: Liu et al.'s layout comes out of a COLMAP
-# reconstruction, so its principal point is COLMAP's (pixel centres at +0.5); colmap.colmap_params
-# adds the 0.5 (docs/interop.md).
-DDL_PRINCIPAL_POINT = "colmap"
+# camera_intrinsics_per_view holds K as we keep it (pixel centres at integer coordinates): the
+# authors' code projects with it and indexes pixels by rounding, and model_io.read_model reads it so
+# (docs/interop.md).
+DDL_PRINCIPAL_POINT = "integer pixel centres"
 
 
 @dataclass
@@ -174,9 +174,8 @@ def undistortion_maps(K: np.ndarray, model: str, dist: np.ndarray, width: int,
 
 
 def _pinhole_params(K: np.ndarray) -> list[float]:
-    from endomix.labels.sfm.colmap import colmap_params
-
-    return colmap_params("PINHOLE", K, np.zeros(0))  # fx, fy, cx + 0.5, cy + 0.5
+    """fx, fy, cx, cy of the layout's pinhole camera: K's, pixel centres at integer coordinates."""
+    return [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
 
 
 def ddl_folder_names(clips: list[SfmClip]) -> dict[str, str]:
@@ -320,8 +319,8 @@ def _has_descriptors(path: Path) -> bool:
 
 CONVENTIONS = {
     "ddl": {"poses": "motion.yaml: camera-to-world, position x y z, orientation quaternion x y z w",
-            "intrinsics": "camera_intrinsics_per_view: fx fy cx cy of a pinhole camera; principal point in "
-                          "COLMAP's convention (pixel centres at +0.5), as the layout's COLMAP origin has it",
+            "intrinsics": "camera_intrinsics_per_view: fx fy cx cy of a pinhole camera, pixel centres at integer "
+                          "coordinates (as the authors' code indexes pixels: by rounding the projection)",
             "frames": "%08d.jpg named by source frame number (clip.json source_frame_indices)",
             "distortion": "a camera with distortion is undistorted to a pinhole camera with the same K"},
     "colmap": {"pixels": "COLMAP's own (pixel centres at +0.5), as build-sfm wrote them"},
