@@ -635,3 +635,83 @@ def _to_numpy(rec, id_to_frame: dict[int, int], width: int, height: int, num_mod
         track_frames=np.array(tf, np.int64), track_xy=np.array(txy, np.float32).reshape(-1, 2),
         mean_reprojection_error=float(rec.compute_mean_reprojection_error()), num_models=num_models,
     )
+
+
+# Camera models an imported model may use: those the labelling and the shard format describe
+# (docs/format.md, ``distortion``).
+IMPORT_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+@dataclass(frozen=True)
+class ColmapImport:
+    """A COLMAP sparse model read by :func:`read_colmap_model`: the model in our conventions, the image
+    names of its frames (frame index ``i`` = ``names[i]``, every image of the model, registered or
+    not, in natural name order) and the files it was read from."""
+
+    model: SparseModel
+    names: tuple[str, ...]
+    files: dict[str, str]  # role (cameras, images, points3D) -> path
+
+
+def read_colmap_model(model_dir: str | Path) -> ColmapImport:
+    """Any COLMAP sparse model (``cameras``, ``images``, ``points3D`` as .bin or .txt) as a
+    :class:`SparseModel`: one camera (several cameras are accepted only with identical intrinsics),
+    of a model in :data:`IMPORT_CAMERA_MODELS`; observations and principal point moved to integer
+    pixel centres (-0.5). Frame indices are the images' positions in natural name order. Raises
+    InputError naming the file for a model that cannot be read or a camera that is not supported."""
+    import pycolmap
+
+    from endomix.paths import natural_key
+
+    p = Path(model_dir)
+    ext = ".bin" if (p / "images.bin").is_file() else ".txt"
+    files = {k: str(p / f"{k}{ext}") for k in ("cameras", "images", "points3D")}
+    for f in files.values():
+        if not Path(f).is_file():
+            raise InputError(f"{f}: missing; a COLMAP sparse model needs cameras, images and points3D "
+                             "(.bin or .txt)")
+    try:
+        rec = pycolmap.Reconstruction(str(p))
+    except Exception as exc:  # pycolmap raises its own error types for unreadable files
+        raise InputError(f"{p}: cannot read the COLMAP model ({str(exc).splitlines()[0] if str(exc) else exc})"
+                         ) from None
+    cams = list(rec.cameras.values())
+    if not cams:
+        raise InputError(f"{files['cameras']}: no camera; the model has nothing to label")
+    first = cams[0]
+    model = str(first.model_name)
+    if model not in IMPORT_CAMERA_MODELS:
+        raise InputError(f"{files['cameras']}: camera model {model} is not supported; undistort the images "
+                         f"and their model (colmap image_undistorter) or use one of {', '.join(IMPORT_CAMERA_MODELS)}")
+    for c in cams[1:]:
+        if (str(c.model_name) != model or (c.width, c.height) != (first.width, first.height)
+                or not np.allclose(np.asarray(c.params), np.asarray(first.params), rtol=1e-9, atol=1e-9)):
+            raise InputError(f"{files['cameras']}: {len(cams)} cameras with different intrinsics; EndoMix "
+                             "labels a sequence of one camera (split the model or share the camera)")
+    names = tuple(sorted((im.name for im in rec.images.values()), key=natural_key))
+    index = {n: i for i, n in enumerate(names)}
+    id_to_frame = {iid: index[im.name] for iid, im in rec.images.items()}
+    # _to_numpy reads the first camera: every image's camera has the same intrinsics (checked above)
+    out = _to_numpy(rec, id_to_frame, int(first.width), int(first.height), num_models=1)
+    return ColmapImport(out, names, files)
+
+
+def scale_camera_params(model: str, params: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """COLMAP's parameter vector of a camera after resizing its images by ``(sx, sy)``: focal lengths
+    scaled, the principal point (COLMAP's, at +0.5) scaled as ``c * s`` (which is
+    ``(c' + 0.5) * s - 0.5`` in our convention, then +0.5), distortion of normalised coordinates kept."""
+    import pycolmap
+
+    cam = pycolmap.Camera.create_from_model_name(1, model, 1.0, 1, 1)
+    out = np.asarray(params, np.float64).copy()
+    fi, pi = list(cam.focal_length_idxs()), list(cam.principal_point_idxs())
+    if len(fi) == 1:
+        if not np.isclose(sx, sy, rtol=1e-2):
+            raise InputError(f"camera model {model} has one focal length; resize keeping the aspect ratio")
+        out[fi[0]] *= float(np.sqrt(sx * sy))  # the two differ by the rounding of the size only
+    else:
+        out[fi[0]] *= sx
+        out[fi[1]] *= sy
+    out[pi[0]] *= sx
+    out[pi[1]] *= sy
+    return out
