@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -11,7 +12,7 @@ import typer
 from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, finish_build, run, table
 
 _Opt = typer.Option
-Clips = Annotated[list[Path], typer.Argument(help="Clip folders or clips roots (from `endomix clip`), or a "
+Clips = Annotated[list[Path] | None, typer.Argument(help="Clip folders or clips roots (from `endomix clip`), or a "
                                                "video or image folder (clipped first).")]
 OutDir = Annotated[Path, _Opt("--out", "-o", help="Dataset folder to write (resumable).")]
 Matcher = Annotated[str | None, _Opt("--matcher", help="auto (default: chosen for this machine), sift, "
@@ -49,6 +50,16 @@ CompleteTracks = Annotated[bool | None, _Opt("--complete-tracks/--no-complete-tr
                                              "point in the frames near its track where it was not detected, then "
                                              "bundle-adjust (default: about 2x the long-gap labels; docs/sfm.md).")]
 Config = Annotated[Path | None, _Opt("--config", help="TOML recipe with a [build_sfm] table.")]
+FromModel = Annotated[list[Path] | None, _Opt("--from-model", help="Label an existing reconstruction instead "
+                                              "of mapping: a COLMAP sparse model (cameras/images/points3D, bin "
+                                              "or txt) or a ddl sequence (motion.yaml, structure.ply; docs/sfm.md). "
+                                              "Repeat for several; no clips then.")]
+Images = Annotated[Path | None, _Opt("--images", help="--from-model: the model's image folder (default: ddl, "
+                                     "the sequence folder; colmap, images/ next to or above the model).")]
+ModelFormat = Annotated[str, _Opt("--model-format", help="--from-model: auto (ddl where motion.yaml and "
+                                  "structure.ply are, colmap where cameras.bin/.txt is), colmap or ddl.")]
+Size = Annotated[str | None, _Opt("--size", help="--from-model: long side of the output frames (or WxH); "
+                                  "the model's cameras are scaled with them. Default: the images' size.")]
 
 
 def model_file(matcher: str | None, checkpoint: str | None, weights: str | None) -> str | None:
@@ -66,11 +77,27 @@ def model_file(matcher: str | None, checkpoint: str | None, weights: str | None)
     return checkpoint if checkpoint is not None else weights
 
 
+def _report_imported(man: dict, out: Path, json_out: bool) -> None:
+    rows = [{"clip": s["file"], "pairs": s["pairs"], "correspondences": s["correspondences"],
+             "failed": len(s["failures"])} for s in man["shards"]]
+    if json_out:
+        emit_json({"out": str(out), "imported_models": man.get("imported_models", []), "totals": man["totals"],
+                   "failures": man["failures"], "shards": rows})
+    else:
+        typer.echo(table(rows))
+        t = man["totals"]
+        typer.echo(f"{out}: {t['clips']} imported model(s), {t['frames']} frames, {t['pairs']} pairs, "
+                   f"{t['correspondences']} correspondences; {len(man['failures'])} failed")
+        for f in man["failures"]:
+            typer.echo(f"  failed {f['unit']}: {f['reason']}")
+    finish_build(man, out)
+
+
 def register(app: typer.Typer) -> None:
     @app.command("build-sfm")
     def build_sfm_cmd(
-        clips: Clips,
         out: OutDir,
+        clips: Clips = None,
         matcher: Matcher = None,
         weights: Weights = None,
         checkpoint: Checkpoint = None,
@@ -91,6 +118,10 @@ def register(app: typer.Typer) -> None:
         config: Config = None,
         keep_cache: KeepCache = False,
         cache_dir: CacheDir = None,
+        from_model: FromModel = None,
+        images: Images = None,
+        model_format: ModelFormat = "auto",
+        size: Size = None,
         json_out: JsonOut = False,
         verbose: Verbose = False,
         quiet: Quiet = False,
@@ -98,6 +129,8 @@ def register(app: typer.Typer) -> None:
         """Reconstruct each clip with COLMAP and label every registered pair up to --max-gap apart.
 
         Example: endomix build-sfm clips/ --out data/sfm --matcher sift --max-gap 20 --workers 2
+
+        From a reference reconstruction: endomix build-sfm --from-model SEQ --model-format ddl --size 384 --out data/ref
         """
 
         def body() -> None:
@@ -110,6 +143,22 @@ def register(app: typer.Typer) -> None:
 
             if executor not in ("local", "ray"):
                 raise InputError(f"--executor must be local or ray, got {executor!r}")
+            if from_model:
+                if clips:
+                    raise InputError("pass clips or --from-model, not both (--from-model labels an existing "
+                                     "reconstruction, clips are reconstructed)")
+                mapping = {"--matcher": matcher, "--weights": weights, "--checkpoint": checkpoint, "--camera": camera,
+                           "--fov-deg": fov_deg, "--shared-camera": shared_camera, "--cache-dir": cache_dir,
+                           "--device": device}
+                given = [k for k, v in mapping.items() if v is not None] + (["--pipeline"] if pipeline else [])
+                if given:
+                    raise InputError(f"{', '.join(given)}: mapping options; --from-model labels the given "
+                                     "reconstruction as it is (drop them)")
+            elif not clips:
+                raise InputError("pass clip folders (or a video or image folder), or --from-model MODEL")
+            elif images is not None or size is not None or model_format != "auto":
+                raise InputError("--images, --size and --model-format go with --from-model; clips have their "
+                                 "size from `endomix clip --size`")
             section = None
             if config is not None and "build_sfm" in read_toml(config):
                 section = "build_sfm"
@@ -124,6 +173,14 @@ def register(app: typer.Typer) -> None:
             }, section=section)
             ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]
                                 ray_address=ray_address, pipeline=pipeline)
+            if from_model:
+                from endomix.labels.sfm.from_model import build_from_models
+
+                # the reference's tracks as they are unless asked for (refinement moves them)
+                cfg = replace(cfg, refine_tracks=bool(refine_tracks), complete_tracks=bool(complete_tracks))
+                man = build_from_models([str(m) for m in from_model], out, cfg, size, model_format, images, ex)
+                _report_imported(man, out, json_out)
+                return
             man = build_sfm([str(c) for c in clips], out, cfg, ex, cache_dir=cache_dir, keep_cache=keep_cache)
             rows = [{"clip": s["file"], "pairs": s["pairs"], "correspondences": s["correspondences"],
                      "failed": len(s["failures"])} for s in man["shards"]]
