@@ -20,7 +20,11 @@ def register(app: typer.Typer) -> None:
                 "--ground-truth", "-g", help="Ground-truth folder the clips came from (repeatable)."
             ),
         ] = None,
-        gt_format: Annotated[str, typer.Option("--gt-format", help="generic | simcol3d.")] = "generic",
+        gt_format: Annotated[str, typer.Option("--gt-format", help="generic | simcol3d (depth and poses), or "
+                                               "ddl | colmap (a reference reconstruction: 2-D check of the "
+                                               "labels against its points and cameras).")] = "generic",
+        images: Annotated[Path | None, typer.Option("--images", help="--gt-format colmap: the reference's "
+                                                    "image folder (default: images/ next to or above it).")] = None,
         max_pairs: Annotated[
             int | None, typer.Option("--max-pairs", help="Score at most N pairs per clip.")
         ] = None,
@@ -44,6 +48,8 @@ def register(app: typer.Typer) -> None:
         """Score labels against ground truth: pixel error, density, coverage, trajectory after alignment.
 
         Example: endomix audit data/sim_sfm --ground-truth data/sim/colon_000 --plots audit/ --json
+
+        Against a reference reconstruction: endomix audit data/sfm --ground-truth SEQ --gt-format ddl
         """
 
         def body() -> None:
@@ -70,6 +76,32 @@ def register(app: typer.Typer) -> None:
                     "seed": seed,
                 },
             )
+            if gt_format in ("ddl", "colmap"):
+                from endomix.report.audit import REFERENCE_COLUMNS, audit_against_reference, reference_rows
+
+                if not ground_truth:
+                    raise InputError(f"--gt-format {gt_format} needs --ground-truth: the reference model's folder")
+                if plots is not None or overlay is not None:
+                    raise InputError(f"--plots and --overlay are not drawn with --gt-format {gt_format}")
+                summary = audit_against_reference(dataset, list(ground_truth), gt_format, images, max_pairs,
+                                                  seed if seed is not None else 0)
+                if json_out:
+                    emit_json(summary)
+                    return
+                rows, gaps = reference_rows(summary)
+                typer.echo(table(rows, REFERENCE_COLUMNS))
+                typer.echo("\nby gap (full-resolution and clip px):")
+                typer.echo(table(gaps))
+                for c in summary["clips"]:
+                    fl = c["floor"]
+                    floor = (f"{fl['reference_reprojection_median_px']:.3f} px (the reference's median "
+                             "reprojection error)" if fl["reference_reprojection_median_px"] is not None
+                             else fl["reference_reprojection_note"])
+                    typer.echo(f"  {c['clip']}: floor {floor}; local affine fit residual "
+                               f"{fl['affine_fit_residual_median_full_px']} full px")
+                return
+            if images is not None:
+                raise InputError("--images goes with --gt-format colmap or ddl")
             if not ground_truth and plots is not None:
                 raise InputError("--plots needs --ground-truth (there is no error to plot without it)")
             res = audit_dataset(dataset, ground_truth, cfg)
