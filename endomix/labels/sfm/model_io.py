@@ -202,7 +202,7 @@ def _numbers(path: Path, kind: type = float) -> list:
 
 
 def _quat_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
-    """Rotation of a quaternion (not normalised here: a non-unit one is refused by the pose check)."""
+    """Rotation of a unit quaternion."""
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
@@ -231,7 +231,12 @@ def read_motion_yaml(path: Path) -> np.ndarray:
     for i in range(len(poses)):
         try:
             pos, q = poses[i]["position"], poses[i]["orientation"]
-            out[i, :3, :3] = _quat_matrix(q["x"], q["y"], q["z"], q["w"])
+            qv = np.array([q["x"], q["y"], q["z"], q["w"]])
+            n = float(np.linalg.norm(qv))
+            if not np.isfinite(n) or abs(n - 1.0) > 1e-2:
+                raise InputError(f"{path}: poses[{i}] has an orientation of norm {n:g}, not a unit quaternion "
+                                 "(not a rotation); the model's poses are degenerate")
+            out[i, :3, :3] = _quat_matrix(*(qv / n))
             out[i, :3, 3] = [pos["x"], pos["y"], pos["z"]]
         except KeyError:
             raise InputError(f"{path}: poses[{i}] lacks a position x y z or an orientation x y z w") from None
