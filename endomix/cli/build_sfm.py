@@ -58,8 +58,8 @@ Images = Annotated[Path | None, _Opt("--images", help="--from-model: the model's
                                      "the sequence folder; colmap, images/ next to or above the model).")]
 ModelFormat = Annotated[str, _Opt("--model-format", help="--from-model: auto (ddl where motion.yaml and "
                                   "structure.ply are, colmap where cameras.bin/.txt is), colmap or ddl.")]
-Size = Annotated[str | None, _Opt("--size", help="--from-model: long side of the output frames (or WxH); "
-                                  "the model's cameras are scaled with them. Default: the images' size.")]
+Size = Annotated[str | None, _Opt("--size", help="Resize: long side (e.g. 384) or exact WxH, with --from-model; "
+                                  "the model's cameras are scaled with the frames. Default: the images' size.")]
 
 
 def model_file(matcher: str | None, checkpoint: str | None, weights: str | None) -> str | None:
