@@ -286,3 +286,49 @@ def test_export_cli_help_errors_and_json(sfm_dataset, tmp_path):
     r = CliRunner().invoke(app, ["export", str(dataset), "--format", "ddl", "--out", str(tmp_path / "d"), "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["clips"][0]["views"] == len(_model(dataset).frame_ids)
+
+
+def _labels(dataset: Path) -> tuple[np.ndarray, list[np.ndarray]]:
+    (shard,) = sorted(dataset.glob("shard-*.h5"))
+    with h5py.File(shard, "r") as f:
+        (g,) = f["clips"].values()
+        pairs, off, corr = g["pairs"][()], g["corr_offsets"][()], g["corr"][()]
+    return pairs, [corr[off[i]:off[i + 1]] for i in range(len(pairs))]
+
+
+def test_ddl_round_trip_through_the_importer_gives_the_same_labels(sfm_dataset, tmp_path):
+    """Export to ddl, import with `build-sfm --from-model` (endomix.labels.sfm.from_model): the same
+    model (K, poses, points, which views see them) and the same labels within 0.01 px."""
+    try:
+        from endomix.labels.sfm.from_model import build_from_models
+        from endomix.labels.sfm.model_io import read_model
+    except ImportError:
+        pytest.skip("the SfM model importer (endomix.labels.sfm.model_io / from_model, `build-sfm --from-model`) "
+                    "is on branch `import`, not merged here")
+    from endomix.labels.sfm.config import SfmConfig
+    from endomix.labels.sfm.export import export_dataset
+
+    dataset, _, sim = sfm_dataset
+    (entry,) = export_dataset(dataset, "ddl", tmp_path / "ddl")["clips"]
+    folder = tmp_path / "ddl" / entry["folder"]
+    ours = _model(dataset)
+    imp = read_model(folder, "ddl")
+    assert imp.frame_numbers == [FIRST + STEP * int(f) for f in ours.frame_ids]
+    m = imp.model
+    np.testing.assert_array_equal(m.frame_ids, np.arange(len(ours.frame_ids)))  # here every frame registered
+    np.testing.assert_allclose(m.K, ours.K, atol=1e-6)
+    np.testing.assert_allclose(m.cam_from_world, ours.cam_from_world, atol=1e-6)
+    assert len(m.points3D) == len(ours.points3D)
+    np.testing.assert_allclose(m.points3D, ours.points3D, rtol=1e-7, atol=1e-7)
+    # the layout keeps which views see a point (a COLMAP track may observe it twice in one view)
+    o0, o1 = ours.track_offsets, m.track_offsets
+    for p in range(len(ours.points3D)):
+        assert sorted(set(ours.track_frames[o0[p]:o0[p + 1]].tolist())) == m.track_frames[o1[p]:o1[p + 1]].tolist()
+    cfg = SfmConfig(matcher="sift", camera=str(sim / "K.txt"), refine_tracks=False, complete_tracks=False,
+                    domain="sim", seed=0)
+    build_from_models([folder], tmp_path / "rt", cfg)
+    p0, c0 = _labels(dataset)
+    p1, c1 = _labels(tmp_path / "rt")
+    np.testing.assert_array_equal(p0, p1)
+    assert [len(c) for c in c0] == [len(c) for c in c1]
+    assert max(float(np.abs(a - b).max()) for a, b in zip(c0, c1, strict=True)) < 0.01

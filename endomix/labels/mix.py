@@ -201,11 +201,15 @@ def _clip_inputs(src: MixSource, mix: Mix, out: Path) -> list[str]:
     return ready
 
 
+FROM_MODEL_KEYS = ("size", "model_format", "images")  # options of an imported model, not of SfmConfig
+
+
 def _sfm_config(src: MixSource, mix: Mix):
     from endomix.labels.sfm.config import SfmConfig
 
+    options = {k: v for k, v in src.options.items() if not (src.from_model and k in FROM_MODEL_KEYS)}
     return _config(SfmConfig, src.recipe, "build_sfm", {"domain": src.domain, "max_gap": mix.settings.get("max_gap")},
-                   src.options)
+                   options)
 
 
 def _build_sfm(src: MixSource, mix: Mix, out: Path, ex: ExecutorConfig) -> dict[str, Any]:
@@ -213,24 +217,26 @@ def _build_sfm(src: MixSource, mix: Mix, out: Path, ex: ExecutorConfig) -> dict[
 
     cfg = _sfm_config(src, mix)
     if src.from_model:
-        return _build_from_model(src, cfg, out / src.domain, ex)
+        return _build_from_model(src, mix, cfg, out / src.domain, ex)
     return build_sfm(_clip_inputs(src, mix, out), out / src.domain, cfg, ex)
 
 
-def _build_from_model(src: MixSource, cfg, dataset: Path, ex: ExecutorConfig) -> dict[str, Any]:
-    """``build-sfm --from-model``: label an existing SfM model (the importer of branch ``import``)."""
+def _build_from_model(src: MixSource, mix: Mix, cfg, dataset: Path, ex: ExecutorConfig) -> dict[str, Any]:
+    """``build-sfm --from-model``: label existing reconstructions (COLMAP or ddl) as they are, resized to
+    the source's ``options.size`` (else the mix's ``size``); track refinement and completion only when
+    the source's options ask for them (they move the reference's observations), as on the command line."""
     try:
-        from endomix.labels.sfm import model_io
+        from endomix.labels.sfm.from_model import build_from_models
     except ImportError:
         raise MissingDependencyError(
-            f"{src.domain}: from_model needs the SfM model importer (endomix.labels.sfm.model_io, `build-sfm "
+            f"{src.domain}: from_model needs the SfM model importer (endomix.labels.sfm.from_model, `build-sfm "
             "--from-model`), which this EndoMix does not have; merge branch `import` or reconstruct the source "
             "instead (drop from_model)") from None
-    build = getattr(model_io, "build_from_model", None)
-    if build is None:
-        raise MissingDependencyError(f"{src.domain}: endomix.labels.sfm.model_io has no build_from_model; "
-                                     "update EndoMix")
-    return build([Path(p) for p in src.inputs], dataset, cfg, ex)
+    cfg = replace(cfg, refine_tracks=bool(src.options.get("refine_tracks", False)),
+                  complete_tracks=bool(src.options.get("complete_tracks", False)))
+    size = src.options.get("size", mix.settings.get("size"))
+    return build_from_models(list(src.inputs), dataset, cfg, size, str(src.options.get("model_format", "auto")),
+                             src.options.get("images"), ex)
 
 
 def _build_synthetic(src: MixSource, mix: Mix, out: Path, ex: ExecutorConfig) -> dict[str, Any]:
