@@ -8,8 +8,8 @@ from endomix.cli import _COMMAND_MODULES, app
 from endomix.cli.common import run, table
 from endomix.errors import InputError
 
-COMMANDS = ["simulate", "clip", "build-synthetic", "build-depth", "build-sfm", "stats", "verify", "audit",
-            "train", "import-weights", "match", "eval", "doctor", "demo"]
+COMMANDS = ["simulate", "clip", "build-synthetic", "build-depth", "build-sfm", "build-mix", "stats", "verify",
+            "audit", "export", "train", "import-weights", "match", "eval", "doctor", "demo"]
 
 
 def test_every_stage_is_listed_in_data_flow_order():

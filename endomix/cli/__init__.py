@@ -39,7 +39,8 @@ def _root(
     """Endo-Mix6 correspondence labels and EndoMatcher training for endoscopic image matching.
 
     Stages, in the order data flows: simulate | clip -> build-synthetic | build-depth | build-sfm ->
-    stats | verify | audit -> train -> match | eval. `endomix doctor` says what this machine can do.
+    stats | verify | audit -> train -> match | eval. `endomix build-mix` builds a whole mix,
+    `endomix export` writes SfM data for other tools. `endomix doctor` says what this machine can do.
 
     Example: endomix demo --out demo_out  (the whole flow on simulated data, about 2.5 minutes on 2 CPU
     cores; it prints each command it runs). Then: endomix COMMAND --help.
