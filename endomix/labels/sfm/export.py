@@ -363,6 +363,10 @@ def export_dataset(dataset: str | Path, fmt: str, out: str | Path, cache_dir: st
     for clip in progress(found, desc=f"export {fmt}", total=len(found)):
         model_dir = root / "colmap" / clip.clip_id
         try:
+            imported = (clip.provenance.get("imported_model") or {}).get("path")
+            if imported and not model_dir.is_dir():
+                raise InputError(f"clip {clip.clip_id} was imported from {imported} (build-sfm --from-model): that "
+                                 "reconstruction is its model; export the datasets that build-sfm reconstructed")
             if fmt != "hloc" and not (model_dir / "images.bin").is_file():
                 raise InputError(f"clip {clip.clip_id}: no COLMAP model at {model_dir}; rebuild the dataset with "
                                  "export_colmap = true (the default)")
