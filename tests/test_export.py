@@ -177,6 +177,21 @@ def test_export_ddl_values_are_the_model(sfm_dataset, tmp_path):
     assert not list((tmp_path / "ddl").glob(".tmp-*"))
 
 
+def test_ddl_frame_numbers_fall_back_to_clip_frames_when_source_frames_repeat():
+    """A clip at a higher rate than its video repeats source frames: one file per frame needs unique
+    numbers, so the clip frame indices name them then."""
+    from endomix.labels.sfm.export import SfmClip
+
+    def clip(src):
+        return SfmClip("c", Path("s.h5"), np.array([0, 1, 2, 5]), np.eye(3), "PINHOLE", np.zeros(0),
+                       np.tile(np.eye(4), (4, 1, 1)), 8, 8, {"source_frame_indices": src}, {})
+
+    assert clip([10, 12, 14, 20]).frame_numbers.tolist() == [10, 12, 14, 20]
+    assert clip([10, 10, 11, 13]).frame_numbers.tolist() == [0, 1, 2, 5]
+    assert clip([10, 10, 11, 13]).frame_numbers_from == "clip_frame_indices"
+    assert clip(None).frame_numbers.tolist() == [0, 1, 2, 5]
+
+
 def test_ddl_undistortion_maps_send_pinhole_pixels_to_distorted_ones():
     """A distorted camera is exported undistorted: the pinhole pixel of a ray maps to its distorted
     pixel (what the frames are resampled with), and no distortion means no resampling."""

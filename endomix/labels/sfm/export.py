@@ -71,12 +71,21 @@ class SfmClip:
         return self._frames, self._mask  # type: ignore[return-value]
 
     @property
-    def frame_numbers(self) -> np.ndarray:
-        """Source (video) frame numbers of the stored frames: provenance ``source_frame_indices``, else
-        the clip frame indices."""
+    def frame_numbers_from(self) -> str:
+        """Where :attr:`frame_numbers` come from: ``source_frame_indices`` when the provenance has them
+        for every stored frame, increasing (a clip at a higher rate than its video repeats source
+        frames, which one file name per frame cannot hold), else ``clip_frame_indices``."""
         src = self.provenance.get("source_frame_indices")
-        if src is not None and len(src) == len(self.frame_ids):
-            return np.asarray(src, np.int64)
+        if src is not None and len(src) == len(self.frame_ids) and np.all(np.diff(np.asarray(src)) > 0):
+            return "source_frame_indices"
+        return "clip_frame_indices"
+
+    @property
+    def frame_numbers(self) -> np.ndarray:
+        """Frame numbers of the stored frames: the source (video) frame numbers, else the clip frame
+        indices (:attr:`frame_numbers_from`)."""
+        if self.frame_numbers_from == "source_frame_indices":
+            return np.asarray(self.provenance["source_frame_indices"], np.int64)
         return self.frame_ids.astype(np.int64)
 
     @property
@@ -231,7 +240,8 @@ def export_ddl_clip(clip: SfmClip, model_dir: Path, out: Path, folder: str, jpeg
     for name, text in texts.items():
         (tmp / name).write_text(text)
     entry = {"clip": clip.clip_id, "folder": folder, "views": len(numbers), "points": int(len(model.points3D)),
-             "frame_numbers": numbers, "clip_frame_indices": model.frame_ids.tolist(),
+             "frame_numbers": numbers, "frame_numbers_from": clip.frame_numbers_from,
+             "clip_frame_indices": model.frame_ids.tolist(),
              "camera_model": model.camera_model, "dist": model.dist.tolist(), "undistorted": maps is not None,
              "K": model.K.tolist(), "width": clip.width, "height": clip.height, "video": clip.video}
     (tmp / CLIP_INFO).write_text(json.dumps(entry, indent=2, sort_keys=True))
