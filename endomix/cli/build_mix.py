@@ -33,8 +33,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Build every source of a mix with its recipe (depth, SfM, synthetic), then Table I and verify.
 
-        Finished, verified domains are skipped; a source whose input is missing is reported by name and
-        the others are built; the exit status is non-zero if any source failed.
+        Finished, verified domains are skipped. A missing input is named, the others are built, exit 2.
 
         Example: endomix build-mix pipelines/endomix6.toml --out data/ --workers 2
         """
