@@ -59,14 +59,16 @@ def register(app: typer.Typer) -> None:
                     typer.echo("\nTable I:")
                     fmt = markdown_table if markdown else table
                     typer.echo(fmt(stats_rows(report["stats"]), COLUMNS))
-                typer.echo("\nverify:")
+                typer.echo("\nverify:" if report["verify"] else "\nverify: no dataset was built")
                 for d, probs in report["verify"].items():
                     typer.echo(f"  {d}: {'ok' if not probs else f'{len(probs)} problem(s): {probs[0]}'}")
             for e in report["sources"]:
                 if e["status"] == "failed":
                     typer.echo(f"failed {e['domain']}: {e['error']}", err=True)
             if report["failed"]:
-                raise InputError(f"{len(report['failed'])} of {len(report['sources'])} source(s) failed (listed "
-                                 f"above: {', '.join(report['failed'])}); the others are in {out}")
+                n, total = len(report["failed"]), len(report["sources"])
+                rest = f"the others are in {out}" if n < total else "none was built"
+                raise InputError(f"{n} of {total} source(s) failed (listed above: {', '.join(report['failed'])}); "
+                                 f"{rest}")
 
         run(body, verbose, quiet)
