@@ -98,7 +98,7 @@ def import_clip(imported: ImportedModel, cfg: SfmConfig, size: int | str | None,
     if len(labels.pairs) == 0:
         raise InputError(f"{prov_in.get('path')}: {len(model.frame_ids)} posed frames but no pair kept >= "
                          f"{cfg.min_corr_per_pair} correspondences after the visibility, occlusion and RANSAC checks")
-    log.info("%s: imported %s model, %d frames, %d points; read %.1f s, labelling %.1f s", cid,
+    log.info("%s: imported %s model, %d frames, %d points; read %.1f s, tracks and labels %.1f s", cid,
              prov_in.get("format"), len(model.frame_ids), len(model.points3D), t1 - t0, t2 - t1)
     n_reg, n_all = int(len(model.frame_ids)), len(frames)
     prior = focal_prior(mask, cfg.fov_deg)
