@@ -35,6 +35,10 @@ def _print_version(value: bool) -> None:
 def _root(
     version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
                                           help="Print the EndoMix version and exit.")] = False,
+    max_pixels: Annotated[float | None, typer.Option(
+        "--max-pixels", min=0.01, max=1e5,
+        help="Refuse image frames larger than this many megapixels, before decoding them (default 40, "
+             "which holds 4K and 8K endoscopes); e.g. endomix --max-pixels 100 match a.png b.png ...")] = None,
 ) -> None:
     """Endo-Mix6 correspondence labels and EndoMatcher training for endoscopic image matching.
 
@@ -44,6 +48,13 @@ def _root(
     Example: endomix demo --out demo_out  (the whole flow on simulated data, about 2.5 minutes on 2 CPU
     cores; it prints each command it runs). Then: endomix COMMAND --help.
     """
+    if max_pixels is not None:
+        import os
+
+        from endomix.imagefiles import MAX_MPX_ENV
+
+        # An environment variable, so worker processes of any executor see the same budget.
+        os.environ[MAX_MPX_ENV] = repr(float(max_pixels))
 
 
 # Order is the data flow: video -> clips -> labels -> shards -> training -> evaluation.

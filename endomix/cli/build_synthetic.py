@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, finish_build, run
+from endomix.errors import EndomixError
 
 OptInt = int | None
 OptFloat = float | None
@@ -54,7 +55,7 @@ def register(app: typer.Typer) -> None:
 
         def body() -> None:
             from endomix.config import load_config
-            from endomix.labels.synthetic import SyntheticConfig, build_synthetic, failed_pairs
+            from endomix.labels.synthetic import SyntheticConfig, build_synthetic, failed_pairs, failed_sources
 
             overrides = {
                 "pairs_per_image": pairs_per_image, "seed": seed, "size": size, "domain": domain,
@@ -82,5 +83,10 @@ def register(app: typer.Typer) -> None:
                            f"{summary['failed_pairs']} of {summary['requested_pairs']} pairs skipped, "
                            f"{summary['failed_units']} source(s) failed")
             finish_build(man, out)
+            bad = failed_sources(man)
+            if bad:
+                # A source frame that could not be used is a failed input, even inside a good folder.
+                raise EndomixError(f"{len(bad)} source frame(s) failed; first: {bad[0]['unit']}: "
+                                   f"{bad[0]['reason']}; the others were built into {out}")
 
         run(body, verbose, quiet)

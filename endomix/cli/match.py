@@ -71,6 +71,8 @@ def register(app: typer.Typer) -> None:
         def body() -> None:
             from endomix.config import load_config
             from endomix.errors import InputError
+
+            _check_sizes(images, sequence)  # before torch is imported: a bomb costs no more than its header
             from matcher.inference import MatchConfig, load_model, match_files
 
             overrides = {"input_size": size, "keypoints": keypoints, "grid_stride": grid_stride,
@@ -107,3 +109,16 @@ def register(app: typer.Typer) -> None:
                 typer.echo(table(rows, ["source", "target", "N_keypoints", "N_pt", "N_inlier", "seconds"]))
 
         run(body, verbose, quiet)
+
+
+def _check_sizes(images: list[Path] | None, sequence: Path | None) -> None:
+    """Refuse an image over the pixel budget from its header, before any model is loaded."""
+    from endomix.imagefiles import check_image_file
+
+    files = list(images or [])
+    if sequence is not None and sequence.is_dir():
+        folder = sequence / "frames" if (sequence / "frames").is_dir() else sequence
+        files += sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp",
+                                                                           ".tif", ".tiff"))
+    for f in files:
+        check_image_file(f)

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.imagefiles import imread, video_path
+from endomix.imagefiles import FrameTooLargeError, check_frame_size, imread, video_path
 from endomix.paths import natural_key
 
 log = logging.getLogger(__name__)
@@ -196,12 +196,16 @@ def open_video(path: Path, backend: str = "auto") -> FrameSource:
     if backend in ("auto", "opencv"):
         try:
             return _probe_opencv(path, require_timestamps=backend == "auto")
+        except FrameTooLargeError:
+            raise
         except InputError as exc:
             if backend == "opencv":
                 raise InputError(f"cannot decode video {path}: {exc} (try --backend auto)") from None
             reasons.append(str(exc))
     try:
         return _probe_pyav(path)
+    except FrameTooLargeError:
+        raise
     except InputError as exc:
         reasons.append(str(exc))
     # The last reason is PyAV's, which is usually the more specific one.
@@ -213,6 +217,7 @@ def _probe_opencv(path: Path, require_timestamps: bool) -> FrameSource:
     try:
         if not cap.isOpened():
             raise InputError("OpenCV cannot open it")
+        check_frame_size(path, cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         stamps = []
         first = None
         # Three frames are enough to see whether the backend reports timestamps at all.
@@ -280,6 +285,7 @@ def _probe_pyav(path: Path) -> FrameSource:
             if not container.streams.video:
                 raise InputError("the file has no video stream")
             stream = container.streams.video[0]
+            check_frame_size(path, stream.codec_context.width or 0, stream.codec_context.height or 0)
             rate = stream.average_rate or stream.guessed_rate
             fps = float(rate) if rate else None
             count = int(stream.frames) if stream.frames else None

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.imagefiles import imread, video_path
+from endomix.imagefiles import check_frame_size, imread, video_path
 from endomix.ingest.fov import detect_fov
 from endomix.paths import natural_key
 
@@ -37,6 +37,10 @@ log = logging.getLogger(__name__)
 
 VIDEO_EXTS = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".mpg", ".mpeg", ".webm", ".wmv")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+# Frames up to 1080p keep their full-resolution FOV analysis (and its exact masks); larger ones are
+# analysed at FOV_ANALYSIS_SIDE.
+FOV_FULL_RES_MAX = 2048
+FOV_ANALYSIS_SIDE = 1024
 
 
 def _safe(name: str) -> str:
@@ -73,6 +77,11 @@ def video_frame_count(path: Path) -> int:
     cap = cv2.VideoCapture(video_path(path))
     if not cap.isOpened():
         raise InputError(f"cannot open video {path}; check the file or convert it to mp4")
+    try:
+        check_frame_size(path, cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    except InputError:
+        cap.release()
+        raise
     n = 0
     try:
         while cap.grab():
@@ -166,6 +175,7 @@ def _read_video_frame(path: str, index: int) -> np.ndarray:
     if not cap.isOpened():
         raise InputError(f"cannot open video {path}")
     try:
+        check_frame_size(path, cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         # Decode forward from the start rather than seek: seeking is not frame-exact for every codec,
         # and a unit must always read the same frame.
         frame = None
@@ -188,7 +198,16 @@ def estimate_fov_mask(img: np.ndarray) -> np.ndarray:
     black border cut away, the largest lit region kept, its holes filled). Returns a full mask if
     that leaves less than 10% of the frame (a dark frame must not lose its content).
     """
-    mask = detect_fov(np.asarray(img)[None]).mask
+    img = np.asarray(img)
+    h, w = img.shape[:2]
+    if max(h, w) > FOV_FULL_RES_MAX:
+        # The opening's kernel grows with the frame, so a 4K frame costs ~40x a 640 px one at full
+        # resolution; the border is found as well on a copy with a 1024 px long side.
+        s = FOV_ANALYSIS_SIDE / max(h, w)
+        small = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+        mask, _ = detect_fov(small[None]).resized((w, h))
+    else:
+        mask = detect_fov(img[None]).mask
     if mask.mean() < 0.1:
         return np.ones(img.shape[:2], bool)
     return mask

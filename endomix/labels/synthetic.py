@@ -58,6 +58,10 @@ log = logging.getLogger(__name__)
 # Keys that say where the build runs, not what it writes: left out of the build key so that a
 # build resumed with another --workers is still the same build.
 _EXECUTION_KEYS = ("workers", "executor")
+# Smaller source frames are refused: upsampled to --size they give pairs with nothing to match.
+MIN_SOURCE_SIDE = 16
+# How a unit whose frame was fine but whose every draw missed the ranges fails: not a bad input.
+NO_WARP = "no acceptable warp"
 
 
 @dataclass(frozen=True)
@@ -368,6 +372,13 @@ def produce_synthetic(unit: dict[str, Any], rng: np.random.Generator, cfg: Synth
     frame's index (the warps are views of the same instant, so the frame gap is 0).
     """
     img, mask, src_index = load_source(unit)
+    h, w = img.shape[:2]
+    if min(h, w) < MIN_SOURCE_SIDE:
+        raise InputError(f"{unit['id']}: the source frame is {w}x{h} px; a source needs at least "
+                         f"{MIN_SOURCE_SIDE} px a side (a tiny frame, upsampled, holds nothing to match)")
+    inside = img[mask] if mask.any() else img.reshape(-1, img.shape[-1])
+    if int(inside.max()) - int(inside.min()) < 2:
+        raise InputError(f"{unit['id']}: the source frame is blank (one colour); not a usable source")
     src, smask = square_crop_resize(img, mask, cfg.size)
     if smask.mean() < 0.05:
         raise InputError(f"{unit['id']}: field of view covers under 5% of the frame; not a usable source")
@@ -391,7 +402,7 @@ def produce_synthetic(unit: dict[str, Any], rng: np.random.Generator, cfg: Synth
         anisos.append(round(pair.anisotropy, 4))
         areas.append([round(a, 4) for a in pair.area_range])
     if not Hs:
-        raise InputError(f"no acceptable warp for any of {cfg.pairs_per_image} pairs in {cfg.max_retries} "
+        raise InputError(f"{NO_WARP} for any of {cfg.pairs_per_image} pairs in {cfg.max_retries} "
                          f"draws each (best overlap {max(best_failed):.3f}, need {cfg.min_overlap}); relax "
                          "the ranges or lower min_overlap")
     n = len(frames)
@@ -434,6 +445,11 @@ def build_synthetic(sources: list[str | Path], out: str | Path, cfg: SyntheticCo
                          extra_manifest={"synthetic": {"requested_pairs": requested,
                                                        "source_units": len(units)},
                                          "input_failures": input_failures})
+
+
+def failed_sources(manifest: dict[str, Any]) -> list[dict[str, Any]]:
+    """Units that failed because their source frame could not be used (unreadable, too large, blank)."""
+    return [f for f in manifest.get("failures") or [] if not str(f.get("reason", "")).startswith(NO_WARP)]
 
 
 def failed_pairs(manifest: dict[str, Any]) -> int:

@@ -20,6 +20,7 @@ import h5py
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.imagefiles import imdecode
 from endomix.shards.format import (
     MANIFEST_NAME,
     MANIFEST_SCHEMA,
@@ -40,7 +41,8 @@ def decode_frame(buf: np.ndarray) -> np.ndarray:
     torchvision's (deprecated) ``decode_jpeg`` no faster per pair (docs/benchmarks.md, "Shard reads").
     """
     buf = np.asarray(buf, dtype=np.uint8)
-    img = cv2.imdecode(buf, _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR)
+    # A hostile shard may hold a decompression bomb: the header's size is checked first.
+    img = imdecode(buf, _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR, "stored in a shard")
     if img is None:
         raise InputError("a stored frame could not be decoded; run `endomix verify --deep` on the dataset")
     return img if _IMREAD_RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

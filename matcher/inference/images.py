@@ -54,7 +54,14 @@ def sequence_images(folder: str | Path) -> list[Path]:
         raise InputError(f"--sequence {d} is not a folder of images")
     if (d / "frames").is_dir():
         d = d / "frames"
-    files = natural_sorted([p for p in d.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS])
+    named = [p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS]
+    # A frame name that is not a readable file (a broken link, a link loop) would silently drop a
+    # frame and shift every pair after it: refuse it instead. Folders named like images are not frames.
+    for p in named:
+        if not p.is_file() and not p.is_dir():
+            raise InputError(f"{p} in --sequence is not a readable file (a broken symlink or a symlink loop?); "
+                             "fix or remove it")
+    files = natural_sorted([p for p in named if p.is_file()])
     if len(files) < 2:
         raise InputError(f"{d} holds {len(files)} image(s); a sequence needs at least 2")
     return files

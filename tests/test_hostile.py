@@ -1,0 +1,251 @@
+"""Hostile input and full disks (issue 22): decompression bombs, manifest path traversal, write errors,
+non-finite numbers, locks, and inputs that used to end in "unexpected X" or in a false success.
+
+Commands run in child processes where memory or the file-size limit is measured, in process
+(CliRunner) otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from endomix.cli import app
+from endomix.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def bomb_png(path: Path, side: int = 20000) -> Path:
+    """A valid all-black ``side x side`` 8-bit gray PNG of a few hundred KB, written without ever holding
+    the image: one deflate block of 100 zero rows, repeated (a full flush makes each repeat identical)."""
+    rows = 100
+    assert side % rows == 0
+    co = zlib.compressobj(9, zlib.DEFLATED, -15)
+    block = co.compress(bytes((side + 1) * rows)) + co.flush(zlib.Z_FULL_FLUSH)
+    n = side * (side + 1)
+    adler = (n % 65521) << 16 | 1  # every byte is zero: a = 1, b = n
+    body = b"\x78\xda" + block * (side // rows) + b"\x03\x00" + struct.pack(">I", adler)
+    ihdr = struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", body)
+                     + _png_chunk(b"IEND", b""))
+    return path
+
+
+# Sets the child's file-size limit (with SIGXFSZ ignored, so a write past it fails with EFBIG instead of
+# killing the process), changes to the working folder, then becomes ``python -m endomix ARGS``.
+_CHILD = """
+import os, resource, signal, sys
+fsize, cwd = int(sys.argv[1]), sys.argv[2]
+if fsize >= 0:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+os.chdir(cwd)
+os.execv(sys.executable, [sys.executable, "-m", "endomix", *sys.argv[3:]])
+"""
+
+
+def run_measured(args: list[str], cwd: Path, fsize: int = -1, timeout: float = 120) -> tuple[int, str, float, float]:
+    """``python -m endomix ARGS`` in a child: (rc, output, its peak RSS in MB, its CPU seconds).
+
+    ``fsize`` >= 0 limits every file the child writes to that many bytes (RLIMIT_FSIZE).
+    """
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    out_path = cwd.parent / f".out-{cwd.name}-{time.monotonic_ns()}"
+    with open(out_path, "wb") as fo:
+        pid = os.posix_spawn(sys.executable, [sys.executable, "-c", _CHILD, str(fsize), str(cwd), *args], env,
+                             file_actions=[(os.POSIX_SPAWN_DUP2, fo.fileno(), 1),
+                                           (os.POSIX_SPAWN_DUP2, fo.fileno(), 2)])
+    t0 = time.monotonic()
+    # wait4 on this child alone: RUSAGE_CHILDREN would mix in every earlier child of the test process.
+    while True:
+        wpid, status, ru = os.wait4(pid, os.WNOHANG)
+        if wpid:
+            break
+        if time.monotonic() - t0 > timeout:
+            os.kill(pid, 9)
+            os.wait4(pid, 0)
+            raise AssertionError(f"endomix {args[0]} ran over {timeout} s: {out_path.read_text(errors='replace')}")
+        time.sleep(0.02)
+    out = out_path.read_text(errors="replace")
+    out_path.unlink()
+    return os.waitstatus_to_exitcode(status), out, ru.ru_maxrss / 1024, ru.ru_utime + ru.ru_stime
+
+
+def error_lines(output: str) -> list[str]:
+    return [ln for ln in output.splitlines() if ln.startswith("error:")]
+
+
+# --------------------------------------------------------------------------------------------------
+# 1. Decompression bombs
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bombs(tmp_path_factory, shared_data):
+    """A folder with a bomb beside a good frame, a folder of three bombs, and a generic depth layout of bombs."""
+    root = tmp_path_factory.mktemp("bombs")
+    good = sorted((shared_data / "bladder-cystoscopy").glob("*.png"))[0]
+    mixed = root / "mixed"
+    mixed.mkdir()
+    bomb = bomb_png(mixed / "bomb.png")
+    (mixed / "good.png").write_bytes(good.read_bytes())
+    three = root / "three"
+    three.mkdir()
+    for i in range(3):
+        (three / f"{i:04d}.png").write_bytes(bomb.read_bytes())
+    gen = root / "generic"
+    (gen / "frames").mkdir(parents=True)
+    for i in range(2):
+        (gen / "frames" / f"{i:06d}.png").write_bytes(bomb.read_bytes())
+    np.save(gen / "depth.npy", np.ones((2, 4, 4), np.float32))
+    np.save(gen / "cam_from_world.npy", np.tile(np.eye(4), (2, 1, 1)))
+    (gen / "K.txt").write_text("100 0 2 0 100 2 0 0 1\n")
+    return {"root": root, "bomb": bomb, "good": mixed / "good.png", "mixed": mixed, "three": three, "generic": gen}
+
+
+def test_bomb_png_is_a_real_bomb(tmp_path):
+    """The generator writes a valid PNG: a small one decodes to the black image it claims."""
+    small = bomb_png(tmp_path / "small.png", side=300)
+    img = cv2.imread(str(small), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (300, 300) and img.max() == 0
+    big = bomb_png(tmp_path / "big.png")
+    assert big.stat().st_size < 2_000_000
+
+
+def test_header_sizes_without_decoding(tmp_path):
+    from endomix.imagefiles import header_size
+
+    img = np.zeros((30, 40, 3), np.uint8)
+    for ext in (".png", ".jpg", ".bmp", ".tif"):
+        ok, buf = cv2.imencode(ext, img)
+        assert ok and header_size(buf) == (40, 30), ext
+    assert header_size(bomb_png(tmp_path / "b.png").read_bytes()) == (20000, 20000)
+    assert header_size(b"not an image") is None
+
+
+def test_pixel_budget_and_its_flag(tmp_path, monkeypatch):
+    from endomix.imagefiles import MAX_MPX_ENV, imread
+
+    p = tmp_path / "f.png"
+    cv2.imwrite(str(p), np.zeros((1000, 1200), np.uint8))
+    assert imread(p).shape == (1000, 1200)
+    monkeypatch.setenv(MAX_MPX_ENV, "1")
+    with pytest.raises(InputError, match=r"^frame .*f.png is 1200x1000 \(1 Mpx\); the limit is 1 Mpx \(--max-pixels\)"):
+        imread(p)
+    monkeypatch.delenv(MAX_MPX_ENV)
+    bomb = bomb_png(tmp_path / "bomb.png")
+    t0 = time.monotonic()
+    with pytest.raises(InputError, match=r"is 20000x20000 \(400 Mpx\); the limit is 40 Mpx"):
+        imread(bomb)
+    assert time.monotonic() - t0 < 2
+    # The root flag raises the budget for the command (and its workers, through the environment).
+    res = CliRunner().invoke(app, ["--max-pixels", "0.5", "match", str(p), str(p)])
+    assert res.exit_code == 2 and "the limit is 0.5 Mpx" in res.output
+    os.environ.pop(MAX_MPX_ENV, None)
+
+
+@pytest.mark.parametrize("case", ["build-synthetic", "match", "match-sequence", "clip", "build-sfm",
+                                  "build-depth"])
+def test_bomb_is_refused_fast_and_small(bombs, case, tmp_path):
+    """In every command that reads images: one line naming the frame, rc 2, under 200 MB and a few CPU s."""
+    b = bombs
+    args = {
+        "build-synthetic": ["build-synthetic", str(b["mixed"]), "--out", str(tmp_path / "x"), "--size", "128"],
+        "match": ["match", str(b["bomb"]), str(b["good"]), "--out", str(tmp_path / "m.npz")],
+        "match-sequence": ["match", "--sequence", str(b["mixed"]), "--out", str(tmp_path / "mm")],
+        "clip": ["clip", str(b["three"]), "--out", str(tmp_path / "c")],
+        "build-sfm": ["build-sfm", str(b["three"]), "--out", str(tmp_path / "s")],
+        "build-depth": ["build-depth", str(b["generic"]), "--format", "generic", "--out", str(tmp_path / "d")],
+    }[case]
+    rc, out, rss, cpu = run_measured(args, tmp_path)
+    assert rc == 2, out
+    errs = error_lines(out)
+    assert len(errs) == 1 and "is 20000x20000 (400 Mpx); the limit is 40 Mpx (--max-pixels)" in errs[0], out
+    assert "Traceback" not in out
+    assert rss < 200, f"{case}: {rss:.0f} MB"
+    # CPU time, not wall time: the machine may be shared; the child's imports are most of it.
+    assert cpu < 4, f"{case}: {cpu:.1f} CPU s"
+
+
+def test_fov_of_a_large_frame_is_found_on_a_small_copy(monkeypatch):
+    """A frame over 2048 px is analysed at 1024 px; the mask comes back at full size and agrees."""
+    from endomix.labels import sources
+
+    h, w = 2400, 3200
+    yy, xx = np.mgrid[0:h, 0:w]
+    disk = (xx - w / 2) ** 2 + (yy - h / 2) ** 2 < (0.45 * h) ** 2
+    rng = np.random.default_rng(0)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[disk] = rng.integers(80, 200, (int(disk.sum()), 3), dtype=np.uint8)
+    seen = []
+    real = sources.detect_fov
+    monkeypatch.setattr(sources, "detect_fov", lambda f, *a, **k: seen.append(f.shape) or real(f, *a, **k))
+    mask = sources.estimate_fov_mask(img)
+    assert seen == [(1, 768, 1024, 3)]
+    assert mask.shape == (h, w) and (mask != disk).mean() < 0.002
+
+
+# --------------------------------------------------------------------------------------------------
+# 5 (build-synthetic and match). False successes on bad frames
+# --------------------------------------------------------------------------------------------------
+
+
+def test_build_synthetic_unreadable_image_given_explicitly_is_a_failure(bladder_frames, tmp_path):
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    res = CliRunner().invoke(app, ["build-synthetic", str(bladder_frames[0]), str(bad), "--out",
+                                   str(tmp_path / "o"), "--size", "64", "--pairs-per-image", "1", "-q"])
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    assert len(errs) == 1 and "1 source frame(s) failed" in errs[0] and "cannot read image" in errs[0]
+
+
+def test_build_synthetic_refuses_black_1x1_frames(tmp_path):
+    src = tmp_path / "tiny"
+    src.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(src / f"{i}.png"), np.zeros((1, 1, 3), np.uint8))
+    res = CliRunner().invoke(app, ["build-synthetic", str(src), "--out", str(tmp_path / "o"), "--size", "64",
+                                   "-q"])
+    assert res.exit_code == 2, res.output
+    assert "no pairs were produced" in res.output and "needs at least 16 px a side" in res.output
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    cv2.imwrite(str(flat / "0.png"), np.full((64, 64, 3), 90, np.uint8))
+    res = CliRunner().invoke(app, ["build-synthetic", str(flat), "--out", str(tmp_path / "o2"), "--size", "64",
+                                   "-q"])
+    assert res.exit_code == 2 and "blank" in res.output, res.output
+
+
+def test_match_sequence_refuses_a_symlink_loop(bladder_frames, tmp_path):
+    from matcher.inference.images import sequence_images
+
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for i, p in enumerate(bladder_frames[:3]):
+        (seq / f"{i:04d}.png").write_bytes(p.read_bytes())
+    loop = seq / "0001a.png"
+    loop.symlink_to(loop)
+    with pytest.raises(InputError, match="0001a.png in --sequence is not a readable file"):
+        sequence_images(seq)
+    loop.unlink()
+    assert len(sequence_images(seq)) == 3
