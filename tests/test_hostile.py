@@ -249,3 +249,83 @@ def test_match_sequence_refuses_a_symlink_loop(bladder_frames, tmp_path):
         sequence_images(seq)
     loop.unlink()
     assert len(sequence_images(seq)) == 3
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. Manifest path traversal
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    from tests.test_shards import _build
+
+    root = tmp_path_factory.mktemp("ds")
+    _build(root / "d")
+    return root / "d"
+
+
+def _hostile_copy(src: Path, dst: Path, how: str) -> Path:
+    """A copy of a dataset whose shards[0] points outside it: an outside file, by '..', absolute or symlink."""
+    import json
+    import shutil
+
+    shutil.copytree(src, dst)
+    evil = dst.parent / "evil.h5"
+    shutil.copy(dst / "shard-00000.h5", evil)  # a valid shard, so only the path can give it away
+    man = json.loads((dst / "manifest.json").read_text())
+    if how == "traversal":
+        man["shards"][0]["file"] = "../evil.h5"
+    elif how == "deep-traversal":
+        (dst / "sub").mkdir()
+        man["shards"][0]["file"] = "sub/../../evil.h5"
+    elif how == "absolute":
+        man["shards"][0]["file"] = str(evil)
+    else:
+        (dst / "shard-00000.h5").unlink()
+        (dst / "shard-00000.h5").symlink_to(evil)
+    (dst / "manifest.json").write_text(json.dumps(man))
+    return dst
+
+
+@pytest.mark.parametrize("how", ["traversal", "deep-traversal", "absolute", "symlink-out"])
+def test_manifest_entries_must_stay_inside_the_dataset(small_dataset, tmp_path, how):
+    from endomix.report.audit import iter_clips
+    from endomix.report.stats import dataset_stats
+    from endomix.shards.reader import ShardDataset, check_checksums, load_manifest
+    from endomix.shards.verify import verify_dataset
+
+    d = _hostile_copy(small_dataset, tmp_path / "d", how)
+    msg = r"shards\[0\].* (is not a plain file name inside the dataset folder|is a symlink that leaves)"
+    for reader in (load_manifest, check_checksums, ShardDataset, lambda p: dataset_stats([p]),
+                   lambda p: list(iter_clips(p))):
+        with pytest.raises(InputError, match=msg):
+            reader(d)
+    problems = verify_dataset(d)
+    assert len(problems) == 1 and "shards[0]" in problems[0]
+    runner = CliRunner()
+    for args in (["verify", str(d)], ["stats", str(d)]):
+        res = runner.invoke(app, args)
+        assert res.exit_code != 0 and "shards[0]" in res.output and "Traceback" not in res.output, (args, res.output)
+
+
+def test_train_refuses_a_manifest_that_leaves_its_folder(small_dataset, tmp_path):
+    d = _hostile_copy(small_dataset, tmp_path / "d", "traversal")
+    recipe = REPO / "pipelines" / "train_demo.toml"
+    res = CliRunner().invoke(app, ["train", "--config", str(recipe), "--data", str(d), "--out",
+                                   str(tmp_path / "run"), "-q"])
+    assert res.exit_code == 2 and "is not a plain file name inside the dataset folder" in res.output, res.output
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_a_symlink_inside_the_folder_is_fine(small_dataset, tmp_path):
+    import shutil
+
+    from endomix.shards.reader import ShardDataset
+
+    d = tmp_path / "d"
+    shutil.copytree(small_dataset, d)
+    (d / "real.bin").write_bytes((d / "shard-00000.h5").read_bytes())
+    (d / "shard-00000.h5").unlink()
+    (d / "shard-00000.h5").symlink_to("real.bin")
+    assert len(ShardDataset(d)) == 21

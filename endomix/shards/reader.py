@@ -70,7 +70,29 @@ def load_manifest(dataset: str | Path) -> dict:
     if man["schema_version"] > SCHEMA_VERSION:
         raise InputError(f"{dataset} uses schema version {man.get('schema_version')}, newer than this "
                          f"EndoMix reads ({SCHEMA_VERSION}); upgrade endomix")
+    for i, entry in enumerate(man["shards"]):
+        check_shard_entry(dataset, i, entry)
     return man
+
+
+def check_shard_entry(dataset: str | Path, i: int, entry: object) -> None:
+    """Refuse a manifest entry whose file is not a plain file name inside the dataset folder.
+
+    Readers open ``dataset / file``: a ``..``, an absolute path or a symlink that leaves the folder would
+    make them read (and verify call "ok") a file the dataset does not own.
+    """
+    where = f"{Path(dataset) / MANIFEST_NAME}: shards[{i}]"
+    name = entry.get("file") if isinstance(entry, dict) else None
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{where} has no file name; the manifest is corrupt: rebuild the dataset")
+    if name in (".", "..") or "/" in name or "\\" in name or "\0" in name or os.path.isabs(name):
+        raise InputError(f"{where}.file {name!r} is not a plain file name inside the dataset folder; the manifest "
+                         "is corrupt or hostile: rebuild the dataset")
+    root = os.path.realpath(dataset)
+    target = os.path.realpath(os.path.join(root, name))
+    if os.path.dirname(target) != root:
+        raise InputError(f"{where}.file {name!r} is a symlink that leaves the dataset folder (to {target}); "
+                         "shards must be files inside it: rebuild the dataset")
 
 
 def sha256_file(path: str | Path) -> str:
