@@ -4,11 +4,17 @@ Every stage has a frozen dataclass config. ``load_config(Cls, path, overrides)``
 (optionally a named section), checks every key against the dataclass fields and their types, fills
 defaults, and applies overrides (flags that the user passed explicitly). Fields without a default
 are mandatory: a recipe that omits them is rejected with the missing key named.
+
+Every float must be finite (TOML and the command line both accept ``nan`` and ``inf``, which
+would pass every ``x < lo`` range check and poison the build or the training) unless its field
+says ``field(..., metadata={"allow_inf": True})``; ``nan`` is never accepted. A recipe read by
+section may only hold the tables EndoMix knows, so a misspelled ``[build_sfmm]`` is refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import types
 import typing
@@ -24,6 +30,10 @@ else:  # pragma: no cover
 
 T = TypeVar("T")
 
+# The tables of sectioned recipes (pipelines/*.toml): one per command, and the Endo-Mix6 recipe's.
+KNOWN_TABLES = frozenset({"simulate", "clip", "build_synthetic", "build_depth", "build_sfm", "match", "eval",
+                          "mix", "sources"})
+
 
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Read a TOML file, with a one-line error for a missing or malformed file."""
@@ -31,13 +41,23 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise InputError(f"config file not found: {p} (pass a TOML recipe, e.g. pipelines/synthetic.toml)")
     try:
-        return tomllib.loads(p.read_text())
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"config file {p} is not UTF-8 text (bad byte at offset {exc.start}); save it as "
+                         "UTF-8") from None
+    except OSError as exc:
+        raise InputError(f"cannot read config file {p}: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"config file {p} is not valid TOML: {exc}") from None
 
 
-def _coerce(value: Any, tp: Any, key: str) -> Any:
-    """Check and convert one value to the annotated type (ints to floats, lists to tuples)."""
+def _coerce(value: Any, tp: Any, key: str, allow_inf: bool = False) -> Any:
+    """Check and convert one value to the annotated type (ints to floats, lists to tuples).
+
+    Floats must be finite; ``allow_inf`` admits +-inf (never nan).
+    """
     origin = typing.get_origin(tp)
     if tp is Any:
         return value
@@ -50,7 +70,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             if a is type(None):
                 continue
             try:
-                return _coerce(value, a, key)
+                return _coerce(value, a, key, allow_inf)
             except InputError as exc:
                 errors.append(str(exc))
         raise InputError(errors[0] if errors else f"config key '{key}': bad value {value!r}")
@@ -66,9 +86,9 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 raise InputError(f"config key '{key}' must have {len(args)} items, got {len(value)}")
-            return tuple(_coerce(v, a, key) for v, a in zip(value, args, strict=True))
+            return tuple(_coerce(v, a, key, allow_inf) for v, a in zip(value, args, strict=True))
         inner = args[0] if args else Any
-        out = [_coerce(v, inner, key) for v in value]
+        out = [_coerce(v, inner, key, allow_inf) for v in value]
         return tuple(out) if origin is tuple else out
     if origin is dict:
         if not isinstance(value, dict):
@@ -83,7 +103,13 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"config key '{key}' must be a number, got {value!r}")
-        return float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an int too large for a float
+            raise InputError(f"config key '{key}' is too large, got {value!r}") from None
+        if math.isnan(value) or (math.isinf(value) and not allow_inf):
+            raise InputError(f"config key '{key}' must be a finite number, got {value!r}")
+        return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise InputError(f"config key '{key}' must be an integer, got {value!r}")
@@ -113,7 +139,8 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name in data:
-            kwargs[f.name] = _coerce(data[f.name], hints[f.name], prefix + f.name)
+            kwargs[f.name] = _coerce(data[f.name], hints[f.name], prefix + f.name,
+                                     bool(f.metadata.get("allow_inf", False)))
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise InputError(f"config key '{prefix}{f.name}' is mandatory for {cls.__name__} and is missing")
     obj = cls(**kwargs)
@@ -140,7 +167,14 @@ def load_config(
         if section is not None:
             if section not in raw:
                 raise InputError(f"config file {path} has no [{section}] table")
+            known = KNOWN_TABLES | {section}
+            unknown = sorted(set(raw) - known)
+            if unknown:
+                raise InputError(f"config file {path} has an unknown table or key [{unknown[0]}]; known tables: "
+                                 f"{', '.join(sorted(known))} (a misspelling?)")
             raw = raw[section]
+            if not isinstance(raw, dict):
+                raise InputError(f"config file {path}: [{section}] must be a table")
         data = dict(raw)
     for key, value in (overrides or {}).items():
         if value is None:

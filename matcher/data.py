@@ -69,6 +69,9 @@ class AugmentConfig:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise InputError(f"config key 'data.augment.{name}' must be in [0, 1], got {v}")
+        for name in ("brightness", "contrast", "noise_std"):
+            if getattr(self, name) < 0:
+                raise InputError(f"config key 'data.augment.{name}' must be >= 0, got {getattr(self, name)}")
         if self.motion_blur_max < 3:
             raise InputError("config key 'data.augment.motion_blur_max' must be at least 3")
         if self.elastic_cells < 1 or self.elastic_alpha < 0:

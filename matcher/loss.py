@@ -39,6 +39,10 @@ class LossConfig:
             raise InputError("scale_weights needs one weight per scale")
         if not self.scales:
             raise InputError("scales must not be empty")
+        if any(n < 1 for n in self.scales):
+            raise InputError(f"scales must be >= 1, got {list(self.scales)}")
+        if self.scale_weights is not None and (any(w < 0 for w in self.scale_weights) or not any(self.scale_weights)):
+            raise InputError(f"scale_weights must be >= 0 and not all 0, got {list(self.scale_weights)}")
 
     def __post_init__(self) -> None:
         self.validate()

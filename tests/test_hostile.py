@@ -329,3 +329,96 @@ def test_a_symlink_inside_the_folder_is_fine(small_dataset, tmp_path):
     (d / "shard-00000.h5").unlink()
     (d / "shard-00000.h5").symlink_to("real.bin")
     assert len(ShardDataset(d)) == 21
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. Non-finite numbers and unknown tables
+# --------------------------------------------------------------------------------------------------
+
+
+def _train_recipe(tmp_path: Path, line: str) -> Path:
+    import re
+
+    text = (REPO / "pipelines" / "train_demo.toml").read_text()
+    key = line.split("=")[0].strip()
+    p = tmp_path / "t.toml"
+    head, sep, stages = text.partition("[[stages]]")
+    if re.search(rf"^{key}\s*=", stages, flags=re.M):
+        stages = re.sub(rf"^{key}\s*=.*$", line, stages, count=1, flags=re.M)
+    else:
+        stages = "\n" + line + stages
+    p.write_text(head + sep + stages)
+    return p
+
+
+@pytest.mark.parametrize("line, msg", [
+    ("weight_decay = inf", "'stages.weight_decay' must be a finite number, got inf"),
+    ("lr = nan", "'stages.lr' must be a finite number, got nan"),
+    ("lr = 1e300", "lr must be in (0, 1]"),
+    ("grad_clip = -1.0", "grad_clip must be >= 0"),
+])
+def test_train_recipe_numbers_must_be_finite_and_in_range(tmp_path, line, msg):
+    from matcher.train.config import load_train_config
+
+    recipe = _train_recipe(tmp_path, line)
+    with pytest.raises(InputError) as exc:
+        load_train_config(recipe)
+    assert msg in str(exc.value)
+
+
+@pytest.mark.parametrize("line, msg", [
+    ("affine_check_px = nan", "'affine_check_px' must be a finite number, got nan"),
+    ("occlusion_min_count = -2", "occlusion_min_count must be >= 1, got -2"),
+    ("ransac_confidence = inf", "must be a finite number, got inf"),
+    ("sift_ratio = 0.0", "sift_ratio must be > 0 and <= 1"),
+])
+def test_sfm_recipe_numbers_must_be_finite_and_in_range(tmp_path, line, msg):
+    from endomix.config import load_config
+    from endomix.labels.sfm.config import SfmConfig
+
+    p = tmp_path / "s.toml"
+    p.write_text(f"[build_sfm]\n{line}\n")
+    with pytest.raises(InputError) as exc:
+        load_config(SfmConfig, p, section="build_sfm")
+    assert msg in str(exc.value)
+
+
+def test_misspelled_table_and_non_utf8_recipe_are_refused(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text("[build_sfm]\nmax_gap = 10\n[build_sfmm]\nmax_gap = 5\n")
+    res = CliRunner().invoke(app, ["build-sfm", str(tmp_path / "nothing"), "--out", str(tmp_path / "o"),
+                                   "--config", str(p)])
+    assert res.exit_code == 2 and error_lines(res.output) == [
+        f"error: config file {p} has an unknown table or key [build_sfmm]; known tables: build_depth, build_sfm, "
+        "build_synthetic, clip, eval, match, mix, simulate, sources (a misspelling?)"], res.output
+    p.write_bytes(b"[build_synthetic]\ndomain = \"caf\xe9\"\n")
+    res = CliRunner().invoke(app, ["build-synthetic", str(tmp_path), "--out", str(tmp_path / "o"), "--config", str(p)])
+    assert res.exit_code == 2 and "is not UTF-8 text (bad byte at offset" in res.output, res.output
+    assert "unexpected" not in res.output
+
+
+@pytest.mark.parametrize("flag, value", [("--rotation", "nan"), ("--translation", "inf"), ("--scale", "-inf")])
+def test_non_finite_flags_are_refused_before_any_output(bladder_frames, tmp_path, flag, value):
+    out = tmp_path / "o"
+    res = CliRunner().invoke(app, ["build-synthetic", str(bladder_frames[0]), "--out", str(out), "--size", "64",
+                                   flag, value])
+    assert res.exit_code == 2, res.output
+    assert len(error_lines(res.output)) == 1 and "must be a finite number" in res.output
+    assert not out.exists()
+
+
+def test_inf_is_allowed_only_where_a_field_says_so():
+    import dataclasses
+
+    from endomix.config import from_dict
+
+    @dataclasses.dataclass(frozen=True)
+    class C:
+        a: float = 1.0
+        b: float = dataclasses.field(default=1.0, metadata={"allow_inf": True})
+        c: tuple[float, ...] = ()
+
+    assert from_dict(C, {"b": float("inf")}).b == float("inf")
+    for bad in ({"a": float("inf")}, {"b": float("nan")}, {"c": [1.0, float("nan")]}, {"a": 10**400}):
+        with pytest.raises(InputError):
+            from_dict(C, bad)

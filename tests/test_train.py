@@ -387,3 +387,47 @@ def test_ddp_two_processes_on_gloo_match_a_single_process(tmp_path, two_domains)
     a, b = ddp["model"], load_checkpoint(tmp_path / "one" / "last.pt")["model"]
     worst = max(float((a[k] - b[k]).abs().max()) for k in a)
     assert worst < 1e-4, worst
+
+
+def test_non_finite_loss_or_weights_stop_with_one_line_and_keep_the_good_checkpoint(tmp_path, two_domains,
+                                                                                   monkeypatch):
+    import matcher.train.step as step_mod
+
+    recipe = load_train_config(_recipe(tmp_path))
+    train(recipe, two_domains, tmp_path / "run", RunOptions(device="cpu", max_steps=2))
+    good = (tmp_path / "run" / "last.pt").read_bytes()
+    real = step_mod._forward_loss
+
+    def nan_loss(net, batch, ctx):
+        out = real(net, batch, ctx)
+        out.per_point = out.per_point * float("nan")
+        return out
+
+    monkeypatch.setattr(step_mod, "_forward_loss", nan_loss)
+    with pytest.raises(InputError, match=r"^training stopped at step 3 \(stage 'first'\): the loss of domain "
+                                         r"'d[AB]' is nan \(not finite\); .*last.pt keeps the last good weights"):
+        train(recipe, two_domains, tmp_path / "run", RunOptions(device="cpu", resume=True))
+    assert (tmp_path / "run" / "last.pt").read_bytes() == good
+    # A finite loss with a NaN gradient (d sqrt(x)/dx at 0 is inf, times 0): stopped at the gradient.
+    def nan_grad(net, batch, ctx):
+        out = real(net, batch, ctx)
+        out.per_point = out.per_point + torch.sqrt(out.per_point * 0)
+        return out
+
+    monkeypatch.setattr(step_mod, "_forward_loss", nan_grad)
+    with pytest.raises(InputError, match=r"^training stopped at step 3 .*: the gradient (of domain 'd[AB]' )?is nan"):
+        train(recipe, two_domains, tmp_path / "run", RunOptions(device="cpu", resume=True))
+    monkeypatch.undo()
+    # Finite gradients but weights that overflow (as an absurd lr would): stopped, no checkpoint written.
+    monkeypatch.setattr(torch.optim.AdamW, "step", lambda self, *a, **k: [
+        p.data.fill_(float("inf")) for g in self.param_groups for p in g["params"]])
+    from endomix.cli import app
+
+    res = CliRunner().invoke(app, ["train", "--config", str(_recipe(tmp_path)), "--data", str(two_domains[0]),
+                                   "--data", str(two_domains[1]), "--out", str(tmp_path / "huge"), "--device", "cpu",
+                                   "-q"])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "training stopped at step 1 (stage 'first'): the weights became inf" in lines[0], \
+        res.output
+    assert "no checkpoint was written" in lines[0] and not (tmp_path / "huge" / "last.pt").exists()

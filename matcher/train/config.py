@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -67,8 +68,9 @@ class StageConfig:
     def validate(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
             raise InputError(f"stage '{self.name}': epochs and batch_size must be at least 1")
-        if self.lr <= 0 or self.weight_decay < 0:
-            raise InputError(f"stage '{self.name}': lr must be > 0 and weight_decay >= 0")
+        if not 0 < self.lr <= 1 or not 0 <= self.weight_decay <= 10:
+            raise InputError(f"stage '{self.name}': lr must be in (0, 1] and weight_decay in [0, 10], got "
+                             f"{self.lr} and {self.weight_decay}")
         if self.warmup_epochs < 0 or self.warmup_epochs > self.epochs:
             raise InputError(f"stage '{self.name}': warmup_epochs must be in [0, epochs={self.epochs}]")
         if self.mgda_every < 1 or self.max_steps_per_epoch < 0 or self.val_max_pairs < 0:
@@ -79,7 +81,10 @@ class StageConfig:
             raise InputError(f"stage '{self.name}': val_fraction must be in [0, 1)")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
             raise InputError(f"stage '{self.name}': min_lr_ratio must be in [0, 1]")
-        bad = {k: v for k, v in self.domain_weights.items() if not isinstance(v, (int, float)) or v < 0}
+        if self.grad_clip < 0:
+            raise InputError(f"stage '{self.name}': grad_clip must be >= 0 (0 = off), got {self.grad_clip}")
+        bad = {k: v for k, v in self.domain_weights.items()
+               if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0}
         if bad:
             raise InputError(f"stage '{self.name}': domain_weights must be numbers >= 0, got {bad}")
 

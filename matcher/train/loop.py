@@ -36,7 +36,7 @@ from matcher.train.config import SELECT_METRIC, RunOptions, StageConfig, TrainCo
 from matcher.train.data import StageData, build_stage_data
 from matcher.train.distributed import DistContext, check_ranks_agree, init_distributed, shutdown_distributed
 from matcher.train.optim import build_optimizer, build_scheduler, set_backbone_frozen
-from matcher.train.step import MGDAState, StepContext, StepResult, train_step
+from matcher.train.step import MGDAState, NonFiniteError, StepContext, StepResult, train_step
 from matcher.train.validation import validate
 
 log = logging.getLogger(__name__)
@@ -298,7 +298,10 @@ class Trainer:
         for batch in bar:
             step_in_stage = p.epoch * data.steps_per_epoch + p.batch
             torch.manual_seed(_torch_seed(self.cfg.seed, p.global_step, self.dist.rank))
-            res = train_step(sc.ctx, batch, sc.mgda, step_in_stage)
+            try:
+                res = train_step(sc.ctx, batch, sc.mgda, step_in_stage)
+            except NonFiniteError as exc:
+                raise _non_finite_stop(exc, p.global_step + 1, stage.name, data.domain_names, self.out) from None
             p.batch += 1
             p.global_step += 1
             losses.append(res.loss)
@@ -424,6 +427,19 @@ class _StageRun:
             dist=dist,
             bf16=bf16,
         )
+
+
+def _non_finite_stop(exc: NonFiniteError, step: int, stage: str, names: list[str], out: Path) -> InputError:
+    """The one line for a loss, gradient or weights that went NaN/inf at ``step``; nothing was saved."""
+    what = exc.component
+    if exc.domain is not None:
+        name = names[exc.domain] if exc.domain < len(names) else str(exc.domain)
+        what = f"{exc.component} of domain '{name}'"
+    kept = (f"{out / 'last.pt'} keeps the last good weights" if (out / "last.pt").exists()
+            else "no checkpoint was written")
+    verb = "became" if exc.component == "weights" else "is"
+    return InputError(f"training stopped at step {step} (stage '{stage}'): the {what} {verb} {exc.value} (not "
+                      f"finite); {kept}; lower the stage's lr or set grad_clip, and check the data")
 
 
 def _trainable_count(model: nn.Module, stage: StageConfig) -> int:

@@ -12,6 +12,7 @@ import torch
 import torch.distributed as tdist
 from torch import Tensor, nn
 
+from endomix.errors import EndomixError
 from matcher.loss import LossConfig, rmsr_loss
 from matcher.mgda import mgda_weights, task_gradients
 from matcher.train.config import StageConfig
@@ -19,6 +20,33 @@ from matcher.train.distributed import DistContext, all_reduce_sum
 from matcher.train.optim import trainable_parameters
 
 log = logging.getLogger(__name__)
+
+
+class NonFiniteError(EndomixError):
+    """A loss, gradient or weight became NaN or infinite; raised before the optimiser applies it.
+
+    ``component`` names what (``"loss"``, ``"gradient"``, ``"weights"``); ``domain`` is the domain index
+    of a per-domain loss or gradient (None for the combined ones). The training loop adds the step.
+    """
+
+    def __init__(self, component: str, domain: int | None, value: float):
+        super().__init__(f"the {component} is {value}")
+        self.component, self.domain, self.value = component, domain, value
+
+
+def _finite_or_raise(values: Tensor, component: str, domains: list[int] | None) -> None:
+    """Raise :class:`NonFiniteError` for the first non-finite entry of ``values`` (one per domain or one)."""
+    ok = torch.isfinite(values)
+    if bool(ok.all()):
+        return
+    i = int(torch.nonzero(~ok).flatten()[0])
+    raise NonFiniteError(component, domains[i] if domains is not None else None, float(values[i]))
+
+
+def _grad_sums(params: list[nn.Parameter]) -> Tensor:
+    # A sum is NaN or inf as soon as one entry is: one cheap reduction per parameter.
+    sums = [p.grad.detach().sum(dtype=torch.float32) for p in params if p.grad is not None]
+    return torch.stack(sums).sum().reshape(1) if sums else torch.zeros(1)
 
 
 @dataclass
@@ -138,6 +166,8 @@ def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in
     n_global = all_reduce_sum(n_local.detach().clone(), dist)
     s_global = all_reduce_sum(s_local.detach().clone(), dist)
     loss_d = s_global / n_global.clamp(min=1.0)
+    # A NaN loss makes NaN gradients and then NaN weights: stop before anything is applied.
+    _finite_or_raise(loss_d[tasks], "loss", tasks)
     if use_mgda:
         if solve:
             w_t = _solve_and_step_grads(ctx, s_local, n_local, n_global, loss_d, tasks, params, mgda)
@@ -157,9 +187,13 @@ def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in
             local = s_local.sum() / n_global.sum().clamp(min=1.0)
         # DDP averages gradients over ranks; scaling by the world size makes that the global sum.
         (local * dist.world_size).backward()
+    _finite_or_raise(_grad_sums(params), "gradient", None)
     if ctx.stage.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(params, ctx.stage.grad_clip)
     ctx.optimizer.step()
+    # Finite gradients can still give non-finite weights (an lr or weight decay far too large).
+    weight_sum = torch.stack([p.detach().sum(dtype=torch.float32) for p in params]).sum().reshape(1)
+    _finite_or_raise(weight_sum, "weights", None)
     lr = float(ctx.optimizer.param_groups[0]["lr"])
     ctx.scheduler.step()
     if weights:
@@ -203,6 +237,7 @@ def _solve_and_step_grads(
         all_reduce_sum(by_task[t] if t in by_task else torch.zeros(numel, device=dist.device), dist)
         for t in tasks
     ]
+    _finite_or_raise(torch.stack([g.sum(dtype=torch.float32) for g in grads]), "gradient", tasks)
     w = mgda_weights(grads, losses=loss_d[tasks], normalization=ctx.stage.mgda_normalization)
     if dist.distributed:  # identical inputs give identical weights; broadcast anyway against float drift
         tdist.broadcast(w, src=0)

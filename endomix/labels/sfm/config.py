@@ -218,6 +218,35 @@ class SfmConfig:
         if self.shared_camera_clips < 1 or self.shared_camera_candidates < 0:
             raise InputError(f"shared_camera_clips must be >= 1 and shared_camera_candidates >= 0 (0 = all), got "
                              f"{self.shared_camera_clips}, {self.shared_camera_candidates}")
+        _check_ranges(self)
         if self.camera not in CAMERA_MODELS and not self.camera.endswith((".txt", ".npy", ".json")):
             raise InputError(f"--camera must be one of {', '.join(CAMERA_MODELS)}, a K.txt file of fixed "
                              f"intrinsics or a camera.json (K and distortion), got {self.camera!r}")
+
+
+# (field, low, high, low inclusive): the remaining numeric fields, so a recipe cannot turn a check
+# off or a build into "no pairs" with a value out of range (floats are finite already: config.py).
+_RANGES = (
+    ("sift_contrast", 0, None, True), ("sift_max_keypoints", 8, None, True), ("sift_ratio", 0, 1, False),
+    ("mask_erode_px", 0, None, True), ("lightglue_detection_threshold", 0, 1, True),
+    ("lightglue_filter_threshold", 0, 1, True), ("lightglue_depth_confidence", -1, 1, True),
+    ("lightglue_width_confidence", -1, 1, True), ("lightglue_max_side", 32, None, True),
+    ("lightglue_batch", 1, None, True), ("hybrid_min_sift_matches", 0, None, True), ("loftr_batch", 1, None, True),
+    ("loftr_min_conf", 0, 1, True), ("loftr_max_side", 32, None, True), ("verify_max_error_px", 0, None, False),
+    ("verify_min_inliers", 1, None, True), ("min_num_matches", 1, None, True), ("init_min_tri_angle", 0, 180, True),
+    ("init_max_forward_motion", 0, 1, False), ("init_min_num_inliers", 1, None, True),
+    ("abs_pose_min_num_inliers", 1, None, True), ("tri_min_angle", 0, 180, True),
+    ("filter_min_tri_angle", 0, 180, True), ("filter_max_reproj_error", 0, None, False),
+    ("visibility_window", 0, None, True), ("occlusion_window", 0, None, True),
+    ("occlusion_radius_px", 0, None, True), ("occlusion_margin", 0, None, True), ("occlusion_min_count", 1, None, True),
+    ("ransac_confidence", 0, 1, False), ("min_corr_per_pair", 1, None, True), ("max_corr_per_pair", 0, None, True),
+)
+
+
+def _check_ranges(cfg: SfmConfig) -> None:
+    for name, lo, hi, lo_incl in _RANGES:
+        v = getattr(cfg, name)
+        ok = (v >= lo if lo_incl else v > lo) and (hi is None or v <= hi)
+        if not ok:
+            low = f"{'>=' if lo_incl else '>'} {lo}"
+            raise InputError(f"{name} must be {low}{f' and <= {hi}' if hi is not None else ''}, got {v}")
