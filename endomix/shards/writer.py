@@ -1,7 +1,10 @@
 """Write one shard atomically and reproducibly.
 
-The shard is written to ``<name>.tmp`` and renamed only after the ``complete`` attribute is set and
-the file is closed, so a crash never leaves a file that reads as a valid shard. Object modification
+The shard is built in memory (HDF5's core driver) and written to ``<name>.tmp`` in one plain write
+when complete, then renamed, so a crash never leaves a file that reads as a valid shard. HDF5 never
+writes to disk itself: a full disk, the file-size limit or an I/O error can only fail that one write,
+which raises a clean OSError (HDF5's own write failures surface late, in object deallocation, where
+they are ignored, and end in a segfault when the interpreter flushes the half-dead file at exit). Object modification
 times are switched off for the file, every group and every dataset, so the same records give the
 same bytes.
 """
@@ -39,11 +42,44 @@ def mount_point(path: str | Path) -> str:
     return str(p)
 
 
-def disk_full(path: str | Path, needed: int) -> DiskFullError:
-    """The one-line error for a full file system under ``path``."""
+def disk_full(path: str | Path, needed: int, exc: BaseException | None = None) -> DiskFullError:
+    """The one-line error for a full file system under ``path`` (or another write error, from ``exc``)."""
     free = shutil.disk_usage(mount_point(path)).free
-    return DiskFullError(f"no space left on {mount_point(path)} (needed about {_mb(needed)} MB, {_mb(free)} MB "
-                         "free); free some space or use another --out, then re-run the same command to resume")
+    code = write_errno(exc) if exc is not None else errno.ENOSPC
+    if code in (None, errno.ENOSPC, errno.EDQUOT):
+        return DiskFullError(f"no space left on {mount_point(path)} (needed about {_mb(needed)} MB, {_mb(free)} MB "
+                             "free); free some space or use another --out, then re-run the same command to resume")
+    return write_failed(Path(path).parent, code)
+
+
+def write_failed(folder: str | Path, code: int) -> DiskFullError:
+    """The one-line error for a write that failed with ``code`` (EFBIG, EIO, ...) in ``folder``."""
+    where = mount_point(folder)
+    free = shutil.disk_usage(where).free
+    why = {errno.EFBIG: "a file grew past the file-size limit (ulimit -f) or the file system's largest file",
+           errno.EIO: "an I/O error (a failing disk or a lost network mount)"}.get(code, os.strerror(code))
+    return DiskFullError(f"cannot write in {printable(folder)}: {why} ({_mb(free)} MB free on {where}); fix it or "
+                         "use another --out, then re-run the same command to resume")
+
+
+# errno values that mean "the output cannot take more bytes": the whole build stops with one line.
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO)
+
+
+def write_errno(exc: BaseException | None) -> int | None:
+    """The errno of a failed write (h5py and SQLite put it only in the message), or None if it is not one."""
+    if not isinstance(exc, (OSError, RuntimeError)):
+        return None
+    if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:
+        return exc.errno
+    text = str(exc)
+    for code in WRITE_ERRNOS:
+        if f"errno = {code}," in text or f"errno = {code} " in text or f"errno = {code})" in text \
+                or os.strerror(code) in text:
+            return code
+    if "disk I/O error" in text:  # SQLite's words for any failed write
+        return errno.EIO
+    return None
 
 
 def _mb(n: int) -> str:
@@ -51,9 +87,9 @@ def _mb(n: int) -> str:
 
 
 def is_no_space(exc: BaseException) -> bool:
-    """Whether an OSError (h5py reports HDF5 write failures as OSError) means the disk is full."""
-    return isinstance(exc, OSError) and (exc.errno == errno.ENOSPC or "errno = 28" in str(exc)
-                                         or "No space left" in str(exc))
+    """Whether an error (h5py reports HDF5 write failures as OSError) means the output cannot be written:
+    a full disk, a quota, the file-size limit or an I/O error."""
+    return write_errno(exc) is not None
 
 
 def encode_frame(img: np.ndarray, encoding: str, jpeg_quality: int = 95) -> np.ndarray:
@@ -121,6 +157,7 @@ class ShardWriter:
         fcpl.set_obj_track_times(False)
         fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
         fapl.set_libver_bounds(h5py.h5f.LIBVER_V110, h5py.h5f.LIBVER_LATEST)
+        fapl.set_fapl_core(1 << 20, False)  # in memory only; _finish writes the image
         fid = h5py.h5f.create(os.fsencode(self.tmp), h5py.h5f.ACC_TRUNC, fcpl=fcpl, fapl=fapl)
         self._file = h5py.File(fid)
         self._clips = _group(self._file, "clips")
@@ -140,12 +177,12 @@ class ShardWriter:
                    else [encode_frame(f, self.encoding, self.jpeg_quality) for f in rec.frames])
         needed = self._estimate(rec, encoded)
         if shutil.disk_usage(self.tmp.parent).free < needed + _HEADROOM:
-            raise disk_full(self.tmp, needed + _HEADROOM + self.tmp.stat().st_size)
+            raise disk_full(self.tmp, needed + _HEADROOM + self._size())
         try:
             self._write_clip(rec, encoded)
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:
             if is_no_space(exc):
-                raise disk_full(self.tmp, needed + _HEADROOM + self.tmp.stat().st_size) from None
+                raise disk_full(self.tmp, needed + _HEADROOM + self._size(), exc) from None
             raise
 
     @staticmethod
@@ -227,11 +264,11 @@ class ShardWriter:
             return
         try:
             self._finish()
-        except OSError as exc:
-            size = self.tmp.stat().st_size if self.tmp.exists() else 0
+        except (OSError, RuntimeError) as exc:
+            size = self._size()
             self._discard()
             if is_no_space(exc):
-                raise disk_full(self.tmp, size + _HEADROOM) from None
+                raise disk_full(self.tmp, size + _HEADROOM, exc) from None
             raise
 
     def _discard(self) -> None:
@@ -254,7 +291,20 @@ class ShardWriter:
         a["failures"] = _attr_json(self._failures)
         a["complete"] = True  # written last: a reader trusts a shard only with this set
         self._file.flush()
+        image = self._file.id.get_file_image()
+        self._image_size = len(image)
         self._file.close()
-        with open(self.tmp, "rb") as fh:
+        with open(self.tmp, "wb") as fh:
+            fh.write(image)
+            fh.flush()
             os.fsync(fh.fileno())
         os.replace(self.tmp, self.path)
+
+    def _size(self) -> int:
+        """Bytes of the shard so far (in memory until it is written)."""
+        try:
+            if self._file is not None and self._file.id.valid:
+                return int(self._file.id.get_filesize())
+        except Exception:  # noqa: BLE001 - only an estimate for the error message
+            pass
+        return getattr(self, "_image_size", 0)
