@@ -15,15 +15,23 @@ from pathlib import Path
 from endomix.errors import InputError
 
 LOCK_NAME = ".lock"
+# The output folder most recently locked in this process, for the CLI's one-line write errors.
+last_output: Path | None = None
 
 
 @contextmanager
-def output_lock(folder: str | Path) -> Iterator[None]:
-    """Hold an exclusive lock on ``folder`` (created if needed); refuse at once if another process holds it."""
+def output_lock(folder: str | Path, name: str = LOCK_NAME) -> Iterator[None]:
+    """Hold an exclusive lock on ``folder`` (created if needed); refuse at once if another process holds it.
+
+    ``name`` is the lock file inside ``folder`` (simulate locks ``.OUT.lock`` beside the folder it swaps).
+    The folder is remembered (:data:`last_output`) so a write error can name it.
+    """
+    global last_output
     folder = Path(folder)
+    last_output = folder
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(folder / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(folder / name, os.O_RDWR | os.O_CREAT, 0o644)
     except PermissionError:
         raise InputError(f"cannot write to {folder}: permission denied; choose another --out") from None
     except OSError as exc:

@@ -1,5 +1,8 @@
 """The CLI as a whole: every stage is listed and documented, and errors are one line."""
 
+import os
+import re
+
 import pytest
 import typer
 from typer.testing import CliRunner
@@ -53,14 +56,21 @@ def test_run_turns_errors_into_one_line_and_exit_codes(capsys):
          "error: cannot write /data/out/x.h5: Read-only file system; fix its permissions or choose another --out"),
         (PermissionError(errno.EACCES, "Permission denied", "/data/out"),
          "error: cannot write /data/out: Permission denied; fix its permissions or choose another --out"),
-        (OSError(errno.ENOSPC, "No space left on device", "/"),
-         "error: no space left on / while writing /; free some space, then re-run the same command to resume"),
         (FileExistsError(errno.EEXIST, "File exists", "/data/out"),
          "error: /data/out: File exists; choose another path"),
     ]:
         with pytest.raises(typer.Exit) as e:
             run(_raise(exc))
         assert e.value.exit_code == 2 and capsys.readouterr().err.strip() == text
+    # Write errors name the folder and its free space (issue 22): full disk, file-size limit, I/O error.
+    for code, text in [(errno.ENOSPC, r"no space left on / \([\d.]+ MB free\); free some space"),
+                       (errno.EFBIG, r"cannot write in /data/out: a file grew past the file-size limit .*\([\d.]+ MB "
+                                     r"free on /\)"),
+                       (errno.EIO, r"cannot write in /data/out: an I/O error")]:
+        with pytest.raises(typer.Exit) as e:
+            run(_raise(OSError(code, os.strerror(code), "/data/out/x.h5")))
+        err = capsys.readouterr().err.strip()
+        assert e.value.exit_code == 2 and err.count("\n") == 0 and re.match("error: " + text, err), err
 
 
 def test_table_aligns_columns():

@@ -66,6 +66,12 @@ def run(fn: Callable[[], Any], verbose: bool = False, quiet: bool = False) -> An
     except Exception as exc:  # noqa: BLE001 - the CLI boundary turns every failure into one line
         if verbose:
             raise
+        from endomix.shards.writer import write_errno
+
+        code = write_errno(exc)  # SQLite and h5py report a failed write as a RuntimeError
+        if code is not None:
+            typer.echo(f"error: {_write_error_line(None, code)}", err=True)
+            raise typer.Exit(2) from None
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         typer.echo(
             f"error: unexpected {type(exc).__name__}: {msg} (re-run with --verbose for the traceback)", err=True
@@ -78,16 +84,36 @@ def _os_error_line(exc: OSError) -> str | None:
     import errno
 
     where = exc.filename if exc.filename is not None else "the output"
-    if exc.errno == errno.ENOSPC:
-        from endomix.shards.writer import mount_point
-
-        return (f"no space left on {mount_point(where if exc.filename else '.')} while writing {where}; free "
-                "some space, then re-run the same command to resume")
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO):
+        return _write_error_line(exc.filename, exc.errno)
+    if exc.errno == errno.ENAMETOOLONG:
+        return (f"{where}: file name too long (a name over 255 bytes, or a path over 4096); choose a shorter "
+                "name")
     if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return f"cannot write {where}: {exc.strerror}; fix its permissions or choose another --out"
     if exc.errno in (errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
         return f"{where}: {exc.strerror}; choose another path"
     return None
+
+
+def _write_error_line(filename: Any, code: int) -> str:
+    """One line for a failed write: the folder written (the file's, else the locked output), its free space."""
+    import errno
+    import os
+    from pathlib import Path
+
+    from endomix import locking
+    from endomix.shards.writer import disk_full, write_failed
+
+    if filename is not None:
+        folder = Path(os.fsdecode(filename)).parent
+    elif locking.last_output is not None:
+        folder = locking.last_output
+    else:
+        folder = Path(".")
+    if code in (errno.ENOSPC, errno.EDQUOT):
+        return str(disk_full(folder / "x", 0)).replace(" (needed about 0.0 MB, ", " (")
+    return str(write_failed(folder, code))
 
 
 def check_out_folder(out: Any, flag: str = "--out") -> None:

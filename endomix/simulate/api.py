@@ -25,6 +25,7 @@ from endomix import __version__
 from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.imagefiles import imwrite, video_path
+from endomix.locking import output_lock
 from endomix.progress import progress
 from endomix.simulate.camera import camera_rays, fov_mask, fov_radius_px, intrinsics
 from endomix.simulate.config import SimulateConfig
@@ -186,6 +187,27 @@ def simulate(
     ``out_dir`` is an error unless ``overwrite``.
     """
     out_dir = Path(out_dir)
+    if out_dir.is_symlink():
+        # Replace the folder the link points to (renaming the link itself would leave it behind as .old-*).
+        out_dir = Path(os.path.realpath(out_dir))
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    # The lock sits beside out_dir (out_dir itself is swapped by a rename): a second simulate into the
+    # same --out is refused instead of silently replacing the first one's clip.
+    with output_lock(out_dir.parent, name=_hidden(out_dir.name, ".lock")):
+        return _simulate_locked(out_dir, cfg, overwrite, threads)
+
+
+def _hidden(name: str, suffix: str) -> str:
+    """``.NAME<suffix>``, or a hashed stand-in when that would pass the 255-byte limit of a file name."""
+    full = f".{name}{suffix}"
+    if len(os.fsencode(full)) <= 255:
+        return full
+    import hashlib
+
+    return f".{hashlib.sha1(os.fsencode(name)).hexdigest()[:16]}{suffix}"
+
+
+def _simulate_locked(out_dir: Path, cfg: SimulateConfig, overwrite: bool, threads: int | None) -> dict:
     if out_dir.exists() and not overwrite:
         raise InputError(f"output folder {out_dir} already exists; pass --overwrite or choose another --out")
     if out_dir.exists() and not out_dir.is_dir():
@@ -200,12 +222,12 @@ def simulate(
     sim = build(cfg)
     t_build = time.perf_counter() - t0
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp = out_dir.parent / _hidden(out_dir.name, f".tmp-{uuid.uuid4().hex[:8]}")
     (tmp / "frames").mkdir(parents=True)
     try:
         video_info = _write(sim, tmp, threads or default_threads())
         if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
+            old = out_dir.parent / _hidden(out_dir.name, f".old-{uuid.uuid4().hex[:8]}")
             out_dir.rename(old)
             tmp.rename(out_dir)
             shutil.rmtree(old, ignore_errors=True)
@@ -265,7 +287,11 @@ def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
     cfg = sim.cfg
     (tmp / MARKER).write_text("written by endomix simulate; --overwrite may replace this folder\n")
     n, s = cfg.frames, cfg.size
-    depth = np.lib.format.open_memmap(tmp / "depth.npy", mode="w+", dtype=np.float32, shape=(n, s, s))
+    # Written frame by frame with plain writes, not a memory map: a full disk under a memory map is a
+    # SIGBUS, under a write an OSError the CLI reports in one line.
+    depth = open(tmp / "depth.npy", "wb")  # noqa: SIM115 - closed in the finally below
+    np.lib.format.write_array_header_1_0(depth, {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
+                                                 "fortran_order": False, "shape": (n, s, s)})
     writer = None
     video = None
     if cfg.video:
@@ -277,20 +303,23 @@ def _write(sim: Simulation, tmp: Path, threads: int) -> dict | None:
                 "OpenCV could not open an mp4v video writer; pass --no-video to write frames only"
             )
         video = {"file": "video.mp4", "fourcc": "mp4v", "fps": cfg.fps}
+    header = depth.tell()
     try:
         frames = render_frames(sim, range(n), threads)
         for i, rgb, dep in progress(frames, desc="simulate", total=n, unit="frame"):
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
             if not imwrite(tmp / "frames" / f"{i:06d}.png", bgr):
                 raise InputError(f"could not write frame {i} under {tmp}; check disk space and permissions")
-            depth[i] = dep
+            depth.seek(header + i * s * s * 4)
+            depth.write(np.ascontiguousarray(dep, dtype=np.float32).tobytes())
             if writer is not None:
                 writer.write(bgr)
+        depth.flush()
+        os.fsync(depth.fileno())
     finally:
+        depth.close()
         if writer is not None:
             writer.release()
-    depth.flush()
-    del depth
     np.save(tmp / "cam_from_world.npy", sim.trajectory.cam_from_world.astype(np.float64))
     np.savetxt(tmp / "K.txt", sim.K, fmt="%.12g")
     imwrite(tmp / "fov_mask.png", sim.mask.astype(np.uint8) * 255)
