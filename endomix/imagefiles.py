@@ -168,8 +168,18 @@ def imwrite(path: str | Path, img: np.ndarray, params: list[int] | tuple[int, ..
     ok, buf = cv2.imencode(Path(path).suffix or ".png", img, list(params))
     if not ok:
         return False
-    buf.tofile(path)
+    write_bytes(path, buf)
     return True
+
+
+def write_bytes(path: str | Path, buf: np.ndarray | bytes) -> None:
+    """Write encoded bytes to ``path``.
+
+    Not ``ndarray.tofile``: a short write there is an OSError without an errno, so a full disk or the
+    file-size limit could not be reported as such.
+    """
+    with open(path, "wb") as f:
+        f.write(buf.tobytes() if isinstance(buf, np.ndarray) else buf)
 
 
 def printable(path: str | Path) -> str:

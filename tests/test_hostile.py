@@ -8,6 +8,7 @@ Commands run in child processes where memory or the file-size limit is measured,
 from __future__ import annotations
 
 import os
+import re
 import struct
 import sys
 import time
@@ -422,3 +423,43 @@ def test_inf_is_allowed_only_where_a_field_says_so():
     for bad in ({"a": float("inf")}, {"b": float("nan")}, {"c": [1.0, float("nan")]}, {"a": 10**400}):
         with pytest.raises(InputError):
             from_dict(C, bad)
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. Write errors: a file-size limit (RLIMIT_FSIZE) in a child process
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim6(tmp_path_factory):
+    """A 6-frame 64 px simulated clip (generic layout), written without any limit."""
+    root = tmp_path_factory.mktemp("sim6")
+    rc, out, _, _ = run_measured(["simulate", "--out", str(root / "sim"), "--frames", "6", "--size", "64",
+                                  "--no-video", "-q"], root)
+    assert rc == 0, out
+    return root / "sim"
+
+
+def _leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.rglob("*") if ".tmp" in p.name or ".old-" in p.name)
+
+
+@pytest.mark.parametrize("case", ["simulate", "build-synthetic", "build-depth", "clip", "build-sfm"])
+def test_write_error_is_one_line_and_leaves_no_temporary_file(sim6, tmp_path, case):
+    out = tmp_path / "out"
+    args = {
+        "simulate": ["simulate", "--out", str(out), "--frames", "6", "--size", "64", "--no-video"],
+        "build-synthetic": ["build-synthetic", str(sim6 / "frames"), "--out", str(out), "--size", "64",
+                            "--images-per-shard", "2"],
+        "build-depth": ["build-depth", str(sim6), "--format", "generic", "--out", str(out)],
+        "clip": ["clip", str(sim6 / "frames"), "--out", str(out), "--seconds", "0.1", "--source-fps", "30"],
+        "build-sfm": ["build-sfm", str(sim6 / "frames"), "--out", str(out), "--matcher", "sift"],
+    }[case]
+    # Over the first small files (locks, recipes), under the first frame or shard.
+    rc, text, _, _ = run_measured([*args, "-q"], tmp_path, fsize=2_000 if case == "clip" else 20_000)
+    assert rc == 2, text
+    errs = error_lines(text)
+    assert len(errs) == 1 and "Traceback" not in text and "errno" not in text, text
+    assert re.search(r"(cannot write in .*: a file grew past the file-size limit|no space left on).*MB free",
+                     errs[0]), errs[0]
+    assert _leftovers(tmp_path) == []

@@ -11,8 +11,10 @@ in its shard and in the manifest, and the build goes on.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -23,12 +25,12 @@ from typing import Any
 import numpy as np
 
 from endomix import __version__
-from endomix.errors import EndomixError, InputError
+from endomix.errors import DiskFullError, EndomixError, InputError
 from endomix.executors import ExecutorConfig, run_jobs, run_pipelined
 from endomix.locking import output_lock
 from endomix.shards.format import MANIFEST_NAME, MANIFEST_SCHEMA, SCHEMA_VERSION, ClipRecord
 from endomix.shards.reader import open_shard, sha256_file
-from endomix.shards.writer import ShardWriter
+from endomix.shards.writer import ShardWriter, disk_full, write_errno, write_failed
 
 log = logging.getLogger(__name__)
 
@@ -87,10 +89,18 @@ def build_shard(out_dir: str, shard_index: int, first_unit: int, units: list[Any
             try:
                 records = produce(unit, rng, config)
             except EndomixError as exc:
+                if isinstance(exc, DiskFullError):
+                    raise  # the output cannot take more: every later unit would fail the same way
                 failures.append({"unit": _unit_label(unit), "reason": str(exc)})
                 log.warning("skipped %s: %s", _unit_label(unit), exc)
                 continue
             except Exception as exc:  # noqa: BLE001 - one bad unit must not stop a long build
+                code = write_errno(exc)
+                if code is not None:
+                    # A write in the unit's own files (caches, models) failed: stop with one line.
+                    where = Path(os.fsdecode(exc.filename)).parent if getattr(exc, "filename", None) else out_dir
+                    raise (disk_full(Path(where) / "x", 0, exc) if code in (errno.ENOSPC, errno.EDQUOT)
+                           else write_failed(where, code)) from None
                 failures.append({"unit": _unit_label(unit), "reason": f"{type(exc).__name__}: {exc}"})
                 log.warning("skipped %s: %s: %s", _unit_label(unit), type(exc).__name__, exc)
                 continue

@@ -82,6 +82,10 @@ def _make_clips(inputs: list[str | Path], out: Path, cfg: ClipConfig, command: s
             _fail(report, path, str(exc))
             continue
         except Exception as exc:  # noqa: BLE001 - one bad input must not stop the others
+            from endomix.shards.writer import write_errno
+
+            if write_errno(exc) is not None:
+                raise  # a full disk or the file-size limit stops every input: the CLI says so in one line
             log.debug("%s failed", path, exc_info=True)
             text = str(exc).strip().splitlines()
             _fail(

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.imagefiles import write_bytes
 from endomix.ingest.clips.config import ClipConfig, output_size
 from endomix.ingest.clips.inputs import _config_digest
 from endomix.ingest.clips.layout import CLIP_SCHEMA, SCHEMA_VERSION
@@ -54,7 +55,7 @@ def _png_bytes(rgb_or_gray: np.ndarray, compression: int) -> np.ndarray:
 
 
 def _write_png(path: Path, rgb_or_gray: np.ndarray, compression: int) -> None:
-    _png_bytes(rgb_or_gray, compression).tofile(path)
+    write_bytes(path, _png_bytes(rgb_or_gray, compression))
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -213,7 +214,7 @@ def _write_clips(
                 # encoding each copy was a third of `clip`'s time on the real video (docs/benchmarks.md).
                 png = _png_bytes(_resize(frame, size), cfg.png_compression)
                 for p, k in uses[i]:
-                    png.tofile(tmp_dirs[p] / "frames" / f"{k:06d}.png")
+                    write_bytes(tmp_dirs[p] / "frames" / f"{k:06d}.png", png)
             for p in finish_at.get(i, []):
                 meta = plans[p]
                 _atomic_json(tmp_dirs[p] / "clip.json", meta)
