@@ -463,3 +463,31 @@ def test_write_error_is_one_line_and_leaves_no_temporary_file(sim6, tmp_path, ca
     assert re.search(r"(cannot write in .*: a file grew past the file-size limit|no space left on).*MB free",
                      errs[0]), errs[0]
     assert _leftovers(tmp_path) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# 5. Locks and leftovers (simulate)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_simulate_is_locked_and_overwrite_through_a_link_leaves_nothing(tmp_path):
+    from endomix.locking import output_lock
+    from endomix.simulate.api import simulate
+    from endomix.simulate.config import SimulateConfig
+
+    cfg = SimulateConfig(frames=6, size=64, seed=1, video=False)
+    out = tmp_path / "s"
+    with output_lock(tmp_path, name=".s.lock"):  # as a running simulate holds it
+        with pytest.raises(InputError, match="is being written by another endomix process"):
+            simulate(out, cfg, threads=1)
+    assert not out.exists()
+    real = tmp_path / "real"
+    simulate(real, cfg, threads=1)
+    link = tmp_path / "L"
+    link.symlink_to(real)
+    simulate(link, cfg, overwrite=True, threads=1)
+    assert link.is_symlink() and (link / "meta.json").is_file()
+    assert _leftovers(tmp_path) == []
+    long = tmp_path / ("x" * 248)
+    simulate(long, cfg, threads=1)
+    assert (long / "meta.json").is_file() and _leftovers(tmp_path) == []
