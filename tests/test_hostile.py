@@ -1,0 +1,493 @@
+"""Hostile input and full disks (issue 22): decompression bombs, manifest path traversal, write errors,
+non-finite numbers, locks, and inputs that used to end in "unexpected X" or in a false success.
+
+Commands run in child processes where memory or the file-size limit is measured, in process
+(CliRunner) otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import struct
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from endomix.cli import app
+from endomix.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def bomb_png(path: Path, side: int = 20000) -> Path:
+    """A valid all-black ``side x side`` 8-bit gray PNG of a few hundred KB, written without ever holding
+    the image: one deflate block of 100 zero rows, repeated (a full flush makes each repeat identical)."""
+    rows = 100
+    assert side % rows == 0
+    co = zlib.compressobj(9, zlib.DEFLATED, -15)
+    block = co.compress(bytes((side + 1) * rows)) + co.flush(zlib.Z_FULL_FLUSH)
+    n = side * (side + 1)
+    adler = (n % 65521) << 16 | 1  # every byte is zero: a = 1, b = n
+    body = b"\x78\xda" + block * (side // rows) + b"\x03\x00" + struct.pack(">I", adler)
+    ihdr = struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", body)
+                     + _png_chunk(b"IEND", b""))
+    return path
+
+
+# Sets the child's file-size limit (with SIGXFSZ ignored, so a write past it fails with EFBIG instead of
+# killing the process), changes to the working folder, then becomes ``python -m endomix ARGS``.
+_CHILD = """
+import os, resource, signal, sys
+fsize, cwd = int(sys.argv[1]), sys.argv[2]
+if fsize >= 0:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+os.chdir(cwd)
+os.execv(sys.executable, [sys.executable, "-m", "endomix", *sys.argv[3:]])
+"""
+
+
+def run_measured(args: list[str], cwd: Path, fsize: int = -1, timeout: float = 120) -> tuple[int, str, float, float]:
+    """``python -m endomix ARGS`` in a child: (rc, output, its peak RSS in MB, its CPU seconds).
+
+    ``fsize`` >= 0 limits every file the child writes to that many bytes (RLIMIT_FSIZE).
+    """
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    out_path = cwd.parent / f".out-{cwd.name}-{time.monotonic_ns()}"
+    with open(out_path, "wb") as fo:
+        pid = os.posix_spawn(sys.executable, [sys.executable, "-c", _CHILD, str(fsize), str(cwd), *args], env,
+                             file_actions=[(os.POSIX_SPAWN_DUP2, fo.fileno(), 1),
+                                           (os.POSIX_SPAWN_DUP2, fo.fileno(), 2)])
+    t0 = time.monotonic()
+    # wait4 on this child alone: RUSAGE_CHILDREN would mix in every earlier child of the test process.
+    while True:
+        wpid, status, ru = os.wait4(pid, os.WNOHANG)
+        if wpid:
+            break
+        if time.monotonic() - t0 > timeout:
+            os.kill(pid, 9)
+            os.wait4(pid, 0)
+            raise AssertionError(f"endomix {args[0]} ran over {timeout} s: {out_path.read_text(errors='replace')}")
+        time.sleep(0.02)
+    out = out_path.read_text(errors="replace")
+    out_path.unlink()
+    return os.waitstatus_to_exitcode(status), out, ru.ru_maxrss / 1024, ru.ru_utime + ru.ru_stime
+
+
+def error_lines(output: str) -> list[str]:
+    return [ln for ln in output.splitlines() if ln.startswith("error:")]
+
+
+# --------------------------------------------------------------------------------------------------
+# 1. Decompression bombs
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bombs(tmp_path_factory, shared_data):
+    """A folder with a bomb beside a good frame, a folder of three bombs, and a generic depth layout of bombs."""
+    root = tmp_path_factory.mktemp("bombs")
+    good = sorted((shared_data / "bladder-cystoscopy").glob("*.png"))[0]
+    mixed = root / "mixed"
+    mixed.mkdir()
+    bomb = bomb_png(mixed / "bomb.png")
+    (mixed / "good.png").write_bytes(good.read_bytes())
+    three = root / "three"
+    three.mkdir()
+    for i in range(3):
+        (three / f"{i:04d}.png").write_bytes(bomb.read_bytes())
+    gen = root / "generic"
+    (gen / "frames").mkdir(parents=True)
+    for i in range(2):
+        (gen / "frames" / f"{i:06d}.png").write_bytes(bomb.read_bytes())
+    np.save(gen / "depth.npy", np.ones((2, 4, 4), np.float32))
+    np.save(gen / "cam_from_world.npy", np.tile(np.eye(4), (2, 1, 1)))
+    (gen / "K.txt").write_text("100 0 2 0 100 2 0 0 1\n")
+    return {"root": root, "bomb": bomb, "good": mixed / "good.png", "mixed": mixed, "three": three, "generic": gen}
+
+
+def test_bomb_png_is_a_real_bomb(tmp_path):
+    """The generator writes a valid PNG: a small one decodes to the black image it claims."""
+    small = bomb_png(tmp_path / "small.png", side=300)
+    img = cv2.imread(str(small), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (300, 300) and img.max() == 0
+    big = bomb_png(tmp_path / "big.png")
+    assert big.stat().st_size < 2_000_000
+
+
+def test_header_sizes_without_decoding(tmp_path):
+    from endomix.imagefiles import header_size
+
+    img = np.zeros((30, 40, 3), np.uint8)
+    for ext in (".png", ".jpg", ".bmp", ".tif"):
+        ok, buf = cv2.imencode(ext, img)
+        assert ok and header_size(buf) == (40, 30), ext
+    assert header_size(bomb_png(tmp_path / "b.png").read_bytes()) == (20000, 20000)
+    assert header_size(b"not an image") is None
+
+
+def test_pixel_budget_and_its_flag(tmp_path, monkeypatch):
+    from endomix.imagefiles import MAX_MPX_ENV, imread
+
+    p = tmp_path / "f.png"
+    cv2.imwrite(str(p), np.zeros((1000, 1200), np.uint8))
+    assert imread(p).shape == (1000, 1200)
+    monkeypatch.setenv(MAX_MPX_ENV, "1")
+    with pytest.raises(InputError, match=r"^frame .*f.png is 1200x1000 \(1 Mpx\); the limit is 1 Mpx \(--max-pixels\)"):
+        imread(p)
+    monkeypatch.delenv(MAX_MPX_ENV)
+    bomb = bomb_png(tmp_path / "bomb.png")
+    t0 = time.monotonic()
+    with pytest.raises(InputError, match=r"is 20000x20000 \(400 Mpx\); the limit is 40 Mpx"):
+        imread(bomb)
+    assert time.monotonic() - t0 < 2
+    # The root flag raises the budget for the command (and its workers, through the environment).
+    res = CliRunner().invoke(app, ["--max-pixels", "0.5", "match", str(p), str(p)])
+    assert res.exit_code == 2 and "the limit is 0.5 Mpx" in res.output
+    os.environ.pop(MAX_MPX_ENV, None)
+
+
+@pytest.mark.parametrize("case", ["build-synthetic", "match", "match-sequence", "clip", "build-sfm",
+                                  "build-depth"])
+def test_bomb_is_refused_fast_and_small(bombs, case, tmp_path):
+    """In every command that reads images: one line naming the frame, rc 2, under 200 MB and a few CPU s."""
+    b = bombs
+    args = {
+        "build-synthetic": ["build-synthetic", str(b["mixed"]), "--out", str(tmp_path / "x"), "--size", "128"],
+        "match": ["match", str(b["bomb"]), str(b["good"]), "--out", str(tmp_path / "m.npz")],
+        "match-sequence": ["match", "--sequence", str(b["mixed"]), "--out", str(tmp_path / "mm")],
+        "clip": ["clip", str(b["three"]), "--out", str(tmp_path / "c")],
+        "build-sfm": ["build-sfm", str(b["three"]), "--out", str(tmp_path / "s")],
+        "build-depth": ["build-depth", str(b["generic"]), "--format", "generic", "--out", str(tmp_path / "d")],
+    }[case]
+    rc, out, rss, cpu = run_measured(args, tmp_path)
+    assert rc == 2, out
+    errs = error_lines(out)
+    assert len(errs) == 1 and "is 20000x20000 (400 Mpx); the limit is 40 Mpx (--max-pixels)" in errs[0], out
+    assert "Traceback" not in out
+    assert rss < 200, f"{case}: {rss:.0f} MB"
+    # CPU time, not wall time: the machine may be shared; the child's imports are most of it.
+    assert cpu < 4, f"{case}: {cpu:.1f} CPU s"
+
+
+def test_fov_of_a_large_frame_is_found_on_a_small_copy(monkeypatch):
+    """A frame over 2048 px is analysed at 1024 px; the mask comes back at full size and agrees."""
+    from endomix.labels import sources
+
+    h, w = 2400, 3200
+    yy, xx = np.mgrid[0:h, 0:w]
+    disk = (xx - w / 2) ** 2 + (yy - h / 2) ** 2 < (0.45 * h) ** 2
+    rng = np.random.default_rng(0)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[disk] = rng.integers(80, 200, (int(disk.sum()), 3), dtype=np.uint8)
+    seen = []
+    real = sources.detect_fov
+    monkeypatch.setattr(sources, "detect_fov", lambda f, *a, **k: seen.append(f.shape) or real(f, *a, **k))
+    mask = sources.estimate_fov_mask(img)
+    assert seen == [(1, 768, 1024, 3)]
+    assert mask.shape == (h, w) and (mask != disk).mean() < 0.002
+
+
+# --------------------------------------------------------------------------------------------------
+# 5 (build-synthetic and match). False successes on bad frames
+# --------------------------------------------------------------------------------------------------
+
+
+def test_build_synthetic_unreadable_image_given_explicitly_is_a_failure(bladder_frames, tmp_path):
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    res = CliRunner().invoke(app, ["build-synthetic", str(bladder_frames[0]), str(bad), "--out",
+                                   str(tmp_path / "o"), "--size", "64", "--pairs-per-image", "1", "-q"])
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    assert len(errs) == 1 and "1 source frame(s) failed" in errs[0] and "cannot read image" in errs[0]
+
+
+def test_build_synthetic_refuses_black_1x1_frames(tmp_path):
+    src = tmp_path / "tiny"
+    src.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(src / f"{i}.png"), np.zeros((1, 1, 3), np.uint8))
+    res = CliRunner().invoke(app, ["build-synthetic", str(src), "--out", str(tmp_path / "o"), "--size", "64",
+                                   "-q"])
+    assert res.exit_code == 2, res.output
+    assert "no pairs were produced" in res.output and "needs at least 16 px a side" in res.output
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    cv2.imwrite(str(flat / "0.png"), np.full((64, 64, 3), 90, np.uint8))
+    res = CliRunner().invoke(app, ["build-synthetic", str(flat), "--out", str(tmp_path / "o2"), "--size", "64",
+                                   "-q"])
+    assert res.exit_code == 2 and "blank" in res.output, res.output
+
+
+def test_match_sequence_refuses_a_symlink_loop(bladder_frames, tmp_path):
+    from matcher.inference.images import sequence_images
+
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for i, p in enumerate(bladder_frames[:3]):
+        (seq / f"{i:04d}.png").write_bytes(p.read_bytes())
+    loop = seq / "0001a.png"
+    loop.symlink_to(loop)
+    with pytest.raises(InputError, match="0001a.png in --sequence is not a readable file"):
+        sequence_images(seq)
+    loop.unlink()
+    assert len(sequence_images(seq)) == 3
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. Manifest path traversal
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    from tests.test_shards import _build
+
+    root = tmp_path_factory.mktemp("ds")
+    _build(root / "d")
+    return root / "d"
+
+
+def _hostile_copy(src: Path, dst: Path, how: str) -> Path:
+    """A copy of a dataset whose shards[0] points outside it: an outside file, by '..', absolute or symlink."""
+    import json
+    import shutil
+
+    shutil.copytree(src, dst)
+    evil = dst.parent / "evil.h5"
+    shutil.copy(dst / "shard-00000.h5", evil)  # a valid shard, so only the path can give it away
+    man = json.loads((dst / "manifest.json").read_text())
+    if how == "traversal":
+        man["shards"][0]["file"] = "../evil.h5"
+    elif how == "deep-traversal":
+        (dst / "sub").mkdir()
+        man["shards"][0]["file"] = "sub/../../evil.h5"
+    elif how == "absolute":
+        man["shards"][0]["file"] = str(evil)
+    else:
+        (dst / "shard-00000.h5").unlink()
+        (dst / "shard-00000.h5").symlink_to(evil)
+    (dst / "manifest.json").write_text(json.dumps(man))
+    return dst
+
+
+@pytest.mark.parametrize("how", ["traversal", "deep-traversal", "absolute", "symlink-out"])
+def test_manifest_entries_must_stay_inside_the_dataset(small_dataset, tmp_path, how):
+    from endomix.report.audit import iter_clips
+    from endomix.report.stats import dataset_stats
+    from endomix.shards.reader import ShardDataset, check_checksums, load_manifest
+    from endomix.shards.verify import verify_dataset
+
+    d = _hostile_copy(small_dataset, tmp_path / "d", how)
+    msg = r"shards\[0\].* (is not a plain file name inside the dataset folder|is a symlink that leaves)"
+    for reader in (load_manifest, check_checksums, ShardDataset, lambda p: dataset_stats([p]),
+                   lambda p: list(iter_clips(p))):
+        with pytest.raises(InputError, match=msg):
+            reader(d)
+    problems = verify_dataset(d)
+    assert len(problems) == 1 and "shards[0]" in problems[0]
+    runner = CliRunner()
+    for args in (["verify", str(d)], ["stats", str(d)]):
+        res = runner.invoke(app, args)
+        assert res.exit_code != 0 and "shards[0]" in res.output and "Traceback" not in res.output, (args, res.output)
+
+
+def test_train_refuses_a_manifest_that_leaves_its_folder(small_dataset, tmp_path):
+    d = _hostile_copy(small_dataset, tmp_path / "d", "traversal")
+    recipe = REPO / "pipelines" / "train_demo.toml"
+    res = CliRunner().invoke(app, ["train", "--config", str(recipe), "--data", str(d), "--out",
+                                   str(tmp_path / "run"), "-q"])
+    assert res.exit_code == 2 and "is not a plain file name inside the dataset folder" in res.output, res.output
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_a_symlink_inside_the_folder_is_fine(small_dataset, tmp_path):
+    import shutil
+
+    from endomix.shards.reader import ShardDataset
+
+    d = tmp_path / "d"
+    shutil.copytree(small_dataset, d)
+    (d / "real.bin").write_bytes((d / "shard-00000.h5").read_bytes())
+    (d / "shard-00000.h5").unlink()
+    (d / "shard-00000.h5").symlink_to("real.bin")
+    assert len(ShardDataset(d)) == 21
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. Non-finite numbers and unknown tables
+# --------------------------------------------------------------------------------------------------
+
+
+def _train_recipe(tmp_path: Path, line: str) -> Path:
+    import re
+
+    text = (REPO / "pipelines" / "train_demo.toml").read_text()
+    key = line.split("=")[0].strip()
+    p = tmp_path / "t.toml"
+    head, sep, stages = text.partition("[[stages]]")
+    if re.search(rf"^{key}\s*=", stages, flags=re.M):
+        stages = re.sub(rf"^{key}\s*=.*$", line, stages, count=1, flags=re.M)
+    else:
+        stages = "\n" + line + stages
+    p.write_text(head + sep + stages)
+    return p
+
+
+@pytest.mark.parametrize("line, msg", [
+    ("weight_decay = inf", "'stages.weight_decay' must be a finite number, got inf"),
+    ("lr = nan", "'stages.lr' must be a finite number, got nan"),
+    ("lr = 1e300", "lr must be in (0, 1]"),
+    ("grad_clip = -1.0", "grad_clip must be >= 0"),
+])
+def test_train_recipe_numbers_must_be_finite_and_in_range(tmp_path, line, msg):
+    from matcher.train.config import load_train_config
+
+    recipe = _train_recipe(tmp_path, line)
+    with pytest.raises(InputError) as exc:
+        load_train_config(recipe)
+    assert msg in str(exc.value)
+
+
+@pytest.mark.parametrize("line, msg", [
+    ("affine_check_px = nan", "'affine_check_px' must be a finite number, got nan"),
+    ("occlusion_min_count = -2", "occlusion_min_count must be >= 1, got -2"),
+    ("ransac_confidence = inf", "must be a finite number, got inf"),
+    ("sift_ratio = 0.0", "sift_ratio must be > 0 and <= 1"),
+])
+def test_sfm_recipe_numbers_must_be_finite_and_in_range(tmp_path, line, msg):
+    from endomix.config import load_config
+    from endomix.labels.sfm.config import SfmConfig
+
+    p = tmp_path / "s.toml"
+    p.write_text(f"[build_sfm]\n{line}\n")
+    with pytest.raises(InputError) as exc:
+        load_config(SfmConfig, p, section="build_sfm")
+    assert msg in str(exc.value)
+
+
+def test_misspelled_table_and_non_utf8_recipe_are_refused(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text("[build_sfm]\nmax_gap = 10\n[build_sfmm]\nmax_gap = 5\n")
+    res = CliRunner().invoke(app, ["build-sfm", str(tmp_path / "nothing"), "--out", str(tmp_path / "o"),
+                                   "--config", str(p)])
+    assert res.exit_code == 2 and error_lines(res.output) == [
+        f"error: config file {p} has an unknown table or key [build_sfmm]; known tables: build_depth, build_sfm, "
+        "build_synthetic, clip, eval, match, mix, simulate, sources (a misspelling?)"], res.output
+    p.write_bytes(b"[build_synthetic]\ndomain = \"caf\xe9\"\n")
+    res = CliRunner().invoke(app, ["build-synthetic", str(tmp_path), "--out", str(tmp_path / "o"), "--config", str(p)])
+    assert res.exit_code == 2 and "is not UTF-8 text (bad byte at offset" in res.output, res.output
+    assert "unexpected" not in res.output
+
+
+@pytest.mark.parametrize("flag, value", [("--rotation", "nan"), ("--translation", "inf"), ("--scale", "-inf")])
+def test_non_finite_flags_are_refused_before_any_output(bladder_frames, tmp_path, flag, value):
+    out = tmp_path / "o"
+    res = CliRunner().invoke(app, ["build-synthetic", str(bladder_frames[0]), "--out", str(out), "--size", "64",
+                                   flag, value])
+    assert res.exit_code == 2, res.output
+    assert len(error_lines(res.output)) == 1 and "must be a finite number" in res.output
+    assert not out.exists()
+
+
+def test_inf_is_allowed_only_where_a_field_says_so():
+    import dataclasses
+
+    from endomix.config import from_dict
+
+    @dataclasses.dataclass(frozen=True)
+    class C:
+        a: float = 1.0
+        b: float = dataclasses.field(default=1.0, metadata={"allow_inf": True})
+        c: tuple[float, ...] = ()
+
+    assert from_dict(C, {"b": float("inf")}).b == float("inf")
+    for bad in ({"a": float("inf")}, {"b": float("nan")}, {"c": [1.0, float("nan")]}, {"a": 10**400}):
+        with pytest.raises(InputError):
+            from_dict(C, bad)
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. Write errors: a file-size limit (RLIMIT_FSIZE) in a child process
+# --------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim6(tmp_path_factory):
+    """A 6-frame 64 px simulated clip (generic layout), written without any limit."""
+    root = tmp_path_factory.mktemp("sim6")
+    rc, out, _, _ = run_measured(["simulate", "--out", str(root / "sim"), "--frames", "6", "--size", "64",
+                                  "--no-video", "-q"], root)
+    assert rc == 0, out
+    return root / "sim"
+
+
+def _leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.rglob("*") if ".tmp" in p.name or ".old-" in p.name)
+
+
+@pytest.mark.parametrize("case", ["simulate", "build-synthetic", "build-depth", "clip", "build-sfm"])
+def test_write_error_is_one_line_and_leaves_no_temporary_file(sim6, tmp_path, case):
+    out = tmp_path / "out"
+    args = {
+        "simulate": ["simulate", "--out", str(out), "--frames", "6", "--size", "64", "--no-video"],
+        "build-synthetic": ["build-synthetic", str(sim6 / "frames"), "--out", str(out), "--size", "64",
+                            "--images-per-shard", "2"],
+        "build-depth": ["build-depth", str(sim6), "--format", "generic", "--out", str(out)],
+        "clip": ["clip", str(sim6 / "frames"), "--out", str(out), "--seconds", "0.1", "--source-fps", "30"],
+        "build-sfm": ["build-sfm", str(sim6 / "frames"), "--out", str(out), "--matcher", "sift"],
+    }[case]
+    # Over the first small files (locks, recipes), under the first frame or shard.
+    rc, text, _, _ = run_measured([*args, "-q"], tmp_path, fsize=2_000 if case == "clip" else 20_000)
+    assert rc == 2, text
+    errs = error_lines(text)
+    assert len(errs) == 1 and "Traceback" not in text and "errno" not in text, text
+    assert re.search(r"(cannot write in .*: a file grew past the file-size limit|no space left on).*MB free",
+                     errs[0]), errs[0]
+    assert _leftovers(tmp_path) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# 5. Locks and leftovers (simulate)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_simulate_is_locked_and_overwrite_through_a_link_leaves_nothing(tmp_path):
+    from endomix.locking import output_lock
+    from endomix.simulate.api import simulate
+    from endomix.simulate.config import SimulateConfig
+
+    cfg = SimulateConfig(frames=6, size=64, seed=1, video=False)
+    out = tmp_path / "s"
+    with output_lock(tmp_path, name=".s.lock"):  # as a running simulate holds it
+        with pytest.raises(InputError, match="is being written by another endomix process"):
+            simulate(out, cfg, threads=1)
+    assert not out.exists()
+    real = tmp_path / "real"
+    simulate(real, cfg, threads=1)
+    link = tmp_path / "L"
+    link.symlink_to(real)
+    simulate(link, cfg, overwrite=True, threads=1)
+    assert link.is_symlink() and (link / "meta.json").is_file()
+    assert _leftovers(tmp_path) == []
+    long = tmp_path / ("x" * 248)
+    simulate(long, cfg, threads=1)
+    assert (long / "meta.json").is_file() and _leftovers(tmp_path) == []
