@@ -63,11 +63,11 @@ def make_clip(sim_dir: Path, clip_dir: Path, frames: int, size: int, seed: int) 
 
 def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> None:
     from endomix.errors import EndomixError
+    from endomix.features.matchers import erode_mask, make_matcher, match_clip
     from endomix.ingest.clips import load_clip
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
     from endomix.labels.sfm.config import SfmConfig
     from endomix.labels.sfm.labels import label_model
-    from endomix.labels.sfm.matchers import erode_mask, make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
 
     cfg = SfmConfig(matcher=matcher, loftr_allow_random=True, loftr_download=False, device="auto")
@@ -226,8 +226,8 @@ def _recipes(args) -> None:
 
 def compare_matching(clip_dir: Path, n: int, reps: int = 2) -> list[dict]:
     """SIFT matching of the first ``n`` frames' SfM pairs, ``opencv`` and ``batched`` alternately."""
+    from endomix.features.matchers import SiftMatcher
     from endomix.ingest.clips import load_clip
-    from endomix.labels.sfm.matchers import SiftMatcher
     from endomix.labels.sfm.pairs import sfm_pairs
 
     clip = load_clip(clip_dir)

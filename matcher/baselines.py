@@ -119,7 +119,7 @@ class IdentityMatcher:
 
 
 class LoftrBaseline:
-    """kornia LoFTR through :mod:`endomix.labels.sfm.loftr` (weights found as build-sfm finds them).
+    """kornia LoFTR through :mod:`endomix.features.loftr` (weights found as build-sfm finds them).
 
     One direction per pair, as the reference implementation reports; matches outside either FOV
     mask are dropped. ``random=True`` gives random weights: plumbing and speed only (logged).
@@ -130,7 +130,7 @@ class LoftrBaseline:
 
     def __init__(self, weights: str | None = None, random: bool = False, size: int = 384, device: str = "cpu",
                  min_conf: float = 0.2, download: bool = False, seed: int = 0):
-        from endomix.labels.sfm.loftr import LoftrMatcher, load_loftr, resolve_device
+        from endomix.features.loftr import LoftrMatcher, load_loftr, resolve_device
 
         model = load_loftr(weights, allow_random=random, download=download, min_conf=min_conf, seed=seed)
         self.size = size
@@ -156,7 +156,7 @@ class LoftrBaseline:
 
 
 class LightGlueBaseline:
-    """DISK or ALIKED + LightGlue through :mod:`endomix.labels.sfm.lightglue` (weights as build-sfm finds them).
+    """DISK or ALIKED + LightGlue through :mod:`endomix.features.lightglue` (weights as build-sfm finds them).
 
     Same protocol as the other baselines: both images at ``size x size`` with their FOV masks,
     matches mapped back to the original pixels. Sparse: PCK is scored at its own matches.
@@ -166,8 +166,8 @@ class LightGlueBaseline:
 
     def __init__(self, features: str = "disk", weights: str | None = None, size: int = 384, device: str = "cpu",
                  max_keypoints: int = 2048, filter_threshold: float = 0.1):
-        from endomix.labels.sfm.lightglue import LightGlueMatcher
-        from endomix.labels.sfm.loftr import resolve_device
+        from endomix.features.lightglue import LightGlueMatcher
+        from endomix.features.loftr import resolve_device
 
         self.size = size
         # erode_px 2: the same FOV erosion as the SIFT baseline

@@ -15,10 +15,10 @@ import pytest
 
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
+from endomix.features.keypoints import cell_ids, merge_dense_matches, unique_one_to_one
+from endomix.features.matchers import MatchResult
 from endomix.labels.sfm.config import SfmConfig
-from endomix.labels.sfm.keypoints import cell_ids, merge_dense_matches, unique_one_to_one
 from endomix.labels.sfm.labels import affine_outliers, observed_near, occluded, project_with_distortion
-from endomix.labels.sfm.matchers import MatchResult
 from endomix.labels.sfm.pairs import label_pairs, sfm_pairs
 from endomix.shards.builder import sha256_file
 from endomix.shards.verify import verify_dataset
@@ -148,8 +148,8 @@ def test_mapping_retries_from_another_focal_when_few_frames_register(tmp_path):
     pytest.importorskip("endomix.simulate.api")
     from dataclasses import replace
 
+    from endomix.features.matchers import make_matcher, match_clip
     from endomix.labels.sfm.colmap import mapping_focal_factors, parse_camera, reconstruct
-    from endomix.labels.sfm.matchers import make_matcher, match_clip
     from endomix.simulate.api import simulate
     from endomix.simulate.config import SimulateConfig
 
@@ -486,7 +486,7 @@ def test_endomatcher_slot_is_looked_up_lazily():
     import importlib
 
     from endomix.errors import InputError
-    from endomix.labels.sfm.matchers import make_matcher
+    from endomix.features.matchers import make_matcher
 
     try:
         has = hasattr(importlib.import_module("matcher.inference"), "EndoMatcherSeedMatcher")
@@ -506,7 +506,7 @@ def test_labels_package_does_not_import_matcher():
     import subprocess
     import sys
 
-    code = ("import sys, endomix.labels.sfm.matchers, endomix.labels.sfm.build; "
+    code = ("import sys, endomix.features.matchers, endomix.labels.sfm.build; "
             "print(sorted(m for m in sys.modules if m == 'matcher' or m.startswith('matcher.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})

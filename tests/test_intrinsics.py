@@ -99,7 +99,7 @@ def test_read_mask_resizes_same_aspect_and_refuses_others(tmp_path):
 @pytest.fixture(scope="module")
 def sim_graph(sim24):
     """The shared 24-frame 160 px simulated clip (true f = 54 px, FOV 110 deg), SIFT-matched once."""
-    from endomix.labels.sfm.matchers import make_matcher, match_clip
+    from endomix.features.matchers import make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
 
     sim, frames, mask = sim24

@@ -28,7 +28,7 @@ SMALL = dict(max_gap=10, window=1, long_gaps=(2, 4, 8), lightglue_max_keypoints=
 def test_every_weights_file_loads_every_key():
     import torch
 
-    from endomix.labels.sfm.lightglue import load_extractor, load_lightglue, load_state
+    from endomix.features.lightglue import load_extractor, load_lightglue, load_state
 
     files = sorted(p.name for p in PKG.glob("*.pth"))
     assert files == ["aliked-n16.pth", "aliked-n16rot.pth", "aliked-n32.pth", "aliked-t16.pth",
@@ -87,7 +87,7 @@ def bladder_pair(bladder_frames):
 
 @pytest.mark.parametrize("features", ["disk", "aliked"])
 def test_real_bladder_pair_gives_over_200_inliers(bladder_pair, features):
-    from endomix.labels.sfm.lightglue import LightGlueMatcher
+    from endomix.features.lightglue import LightGlueMatcher
 
     (a, b), mask = bladder_pair
     m = LightGlueMatcher(features, max_keypoints=1024)
@@ -187,9 +187,9 @@ def test_cache_is_hloc_layout_and_reruns_skip_it(built, sim_clip):
         stored = sum(int((f[a][b]["matches0"][()] > -1).sum()) for a in f for b in f[a])
     assert stored >= res.record.quality["seed_matches"]
     # another keypoint budget is another key: the cache is rebuilt, not reused
+    from endomix.features.cache import FeatureCache
     from endomix.ingest.clips import load_clip
     from endomix.labels.sfm.build import _cache_key
-    from endomix.labels.sfm.cache import FeatureCache
 
     clip = load_clip(sim_clip[0])
     hit = FeatureCache(cache, _cache_key(cfg, clip, "cpu"))
@@ -200,8 +200,8 @@ def test_cache_is_hloc_layout_and_reruns_skip_it(built, sim_clip):
 
 def test_hybrid_adds_learned_matches_on_weak_sift_pairs(sim_clip):
     """sift+aliked-lightglue: SIFT's graph where SIFT is strong, learned matches appended where weak."""
+    from endomix.features.matchers import make_matcher, match_clip
     from endomix.ingest.clips import load_clip
-    from endomix.labels.sfm.matchers import make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
 
     clip = load_clip(sim_clip[0])
@@ -268,7 +268,7 @@ def test_auto_choice_per_device_and_doctor(monkeypatch):
     from typer.testing import CliRunner
 
     from endomix.cli import app
-    from endomix.labels.sfm.matchers import choose_matcher
+    from endomix.features.matchers import choose_matcher
 
     cfg = SfmConfig()
     assert cfg.matcher == "auto"

@@ -10,9 +10,9 @@ import pytest
 
 from endomix.errors import MissingDependencyError
 from endomix.executors import ExecutorConfig
+from endomix.features.loftr import LoftrMatcher, find_weights, load_loftr, weight_candidates
+from endomix.features.matchers import match_clip
 from endomix.labels.sfm.config import SfmConfig
-from endomix.labels.sfm.loftr import LoftrMatcher, find_weights, load_loftr, weight_candidates
-from endomix.labels.sfm.matchers import match_clip
 from tests.test_build_sfm import make_clip
 
 # Random weights give coarse scores below kornia's 0.2 threshold: accept every mutual match.

@@ -44,10 +44,10 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
     """24-frame 160 px simulated colon, mapped and refined: completion adds observations that agree
     with the ground truth, the same ones in 1 and 2 threads, and with the stricter label checks it
     allows, the labels at gaps >= 10 are as many and more accurate."""
+    from endomix.features.matchers import make_matcher, match_clip
     from endomix.geometry import erode_mask
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
     from endomix.labels.sfm.complete import CompleteSettings, complete_model, complete_tracks
-    from endomix.labels.sfm.matchers import make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
     from endomix.labels.sfm.refine import RefineSettings, refine_model, scaled_patch
     from tests.test_sfm_speed import _label_errors

@@ -83,9 +83,9 @@ def _transfer_errors(sim, model, xy, gap: int) -> np.ndarray:
 def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24, tmp_path):
     """24-frame 160 px simulated colon: after refinement the observations of a track agree with the
     ground truth's transfer far better, and the labels' error against the ground truth drops."""
+    from endomix.features.matchers import make_matcher, match_clip
     from endomix.geometry import erode_mask
     from endomix.labels.sfm.colmap import load_model, parse_camera, reconstruct
-    from endomix.labels.sfm.matchers import make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
     from endomix.labels.sfm.refine import refine_model
     from tests.test_sfm_speed import _label_errors

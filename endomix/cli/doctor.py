@@ -22,8 +22,8 @@ def _version(name: str) -> str | None:
 
 def matcher_checks(weights: str | None, cuda: bool) -> list[dict[str, Any]]:
     """One row per seed matcher's weights (endomix.weights), then whether the default matcher can run."""
+    from endomix.features.matchers import choose_matcher
     from endomix.labels.sfm.config import SfmConfig
-    from endomix.labels.sfm.matchers import choose_matcher
     from endomix.weights import WEIGHT_FILES, describe
 
     rows: list[dict[str, Any]] = [{"check": "sift", "ok": True, "value": "built in (OpenCV)", "advice": ""}]

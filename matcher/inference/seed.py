@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.features.matchers import MatchResult as SfmMatchResult
+from endomix.features.matchers import register_seed_matcher
 from endomix.labels.sfm.config import SfmConfig
-from endomix.labels.sfm.matchers import MatchResult as SfmMatchResult
-from endomix.labels.sfm.matchers import register_seed_matcher
 from matcher.inference.config import MatchConfig
 from matcher.inference.models import load_model, model_input_size
 from matcher.inference.pair import match_pair

@@ -25,12 +25,12 @@ import numpy as np
 from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
+from endomix.features.matchers import choose_matcher, make_matcher, match_clip
 from endomix.geometry import erode_mask
 from endomix.labels.sfm.colmap import CameraSpec, SparseModel, parse_camera, reconstruct
 from endomix.labels.sfm.config import LIGHTGLUE_MATCHERS, SfmConfig
 from endomix.labels.sfm.intrinsics import FocalPrior, IntrinsicsLimits, check_intrinsics, focal_prior
 from endomix.labels.sfm.labels import LabelResult, label_model
-from endomix.labels.sfm.matchers import choose_matcher, make_matcher, match_clip
 from endomix.labels.sfm.pairs import sfm_pairs
 from endomix.labels.sfm.shared_camera import CALIBRATED
 from endomix.shards.format import ClipRecord
@@ -65,14 +65,14 @@ class ClipResult:
 def _device(cfg: SfmConfig) -> str:
     if cfg.matcher == "sift":
         return "cpu"
-    from endomix.labels.sfm.loftr import resolve_device
+    from endomix.features.loftr import resolve_device
 
     return resolve_device(cfg.device)
 
 
 def resolve_seed(cfg: SfmConfig) -> tuple[SfmConfig, str, str]:
     """The config with ``auto`` resolved for this machine, the reason, and the device it runs on."""
-    from endomix.labels.sfm.loftr import resolve_device
+    from endomix.features.loftr import resolve_device
 
     chosen, reason = choose_matcher(cfg, resolve_device(cfg.device))
     return chosen, reason, _device(chosen)
@@ -159,7 +159,7 @@ def seed_stage(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | No
     matcher = make_matcher(cfg, device)
     cache = None
     if cache_dir is not None:
-        from endomix.labels.sfm.cache import FeatureCache
+        from endomix.features.cache import FeatureCache
 
         cache = FeatureCache(cache_dir, _cache_key(cfg, clip, device))
     t1 = time.perf_counter()
@@ -475,7 +475,7 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     log.info("seed matcher: %s", reason)
     # Fail before starting workers when the seed cannot run at all (one line, with the fix).
     if cfg.matcher == "loftr":
-        from endomix.labels.sfm.loftr import load_loftr
+        from endomix.features.loftr import load_loftr
 
         load_loftr(cfg.weights, cfg.loftr_allow_random, cfg.loftr_download, cfg.loftr_min_conf, cfg.seed)
     elif cfg.matcher in LIGHTGLUE_MATCHERS or "+" in cfg.matcher:
@@ -502,7 +502,7 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
                         prepare=prefetch_seed)
     man = record_intrinsics(out, man)
     if use_cache and not keep_cache:
-        from endomix.labels.sfm.cache import remove
+        from endomix.features.cache import remove
 
         # build_dataset returns once every shard is complete (one clip per shard, failures included)
         if len(man["shards"]) == len(units):

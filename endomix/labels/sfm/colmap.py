@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.features.keypoints import KeypointGraph
 from endomix.labels.sfm.config import CAMERA_MODELS, SfmConfig
-from endomix.labels.sfm.keypoints import KeypointGraph
 
 log = logging.getLogger(__name__)
 

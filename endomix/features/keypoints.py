@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from endomix.labels.sfm.matchers import MatchResult
+from endomix.features.matchers import MatchResult
 
 
 @dataclass

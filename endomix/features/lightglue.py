@@ -10,7 +10,7 @@ not use.
 
 A :class:`LightGlueMatcher` has native keypoints, like SIFT: each frame is detected once (FOV-masked:
 the strongest ``max_keypoints`` detections inside the eroded mask), every pair is matched by
-LightGlue, and the :class:`~endomix.labels.sfm.keypoints.KeypointGraph` is built directly. Both
+LightGlue, and the :class:`~endomix.features.keypoints.KeypointGraph` is built directly. Both
 detectors return keypoints with pixel centres at integer coordinates (DISK: integer pixels; ALIKED:
 ``(x + 1) / 2 * (W - 1)``), which is our convention, so nothing is shifted; frames larger than
 ``max_side`` are resized for the network and the keypoints mapped back.
@@ -28,13 +28,13 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.features.matchers import MatchResult
 from endomix.geometry import erode_mask, inside_mask, scale_points
-from endomix.labels.sfm.matchers import MatchResult
 from endomix.weights import resolve
 
 if TYPE_CHECKING:
-    from endomix.labels.sfm.cache import FeatureCache
-    from endomix.labels.sfm.keypoints import KeypointGraph
+    from endomix.features.cache import FeatureCache
+    from endomix.features.keypoints import KeypointGraph
 
 log = logging.getLogger(__name__)
 
@@ -270,7 +270,7 @@ class LightGlueMatcher:
 
         Frames in no pair get no keypoints.
         """
-        from endomix.labels.sfm.keypoints import KeypointGraph, unique_one_to_one
+        from endomix.features.keypoints import KeypointGraph, unique_one_to_one
         from endomix.progress import progress
 
         n = len(frames)

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError, MissingDependencyError
+from endomix.features.matchers import MatchResult
 from endomix.geometry import scale_points
-from endomix.labels.sfm.matchers import MatchResult
 
 log = logging.getLogger(__name__)
 

@@ -87,8 +87,8 @@ class FeatureCache:
             return None
 
     def get_features(self, frame: int):
-        """The cached :class:`~endomix.labels.sfm.lightglue.Features` of clip frame ``frame``, or None."""
-        from endomix.labels.sfm.lightglue import Features
+        """The cached :class:`~endomix.features.lightglue.Features` of clip frame ``frame``, or None."""
+        from endomix.features.lightglue import Features
 
         d = self._read(FEATURES_H5, image_name(frame))
         if d is None or "descriptors" not in d:
@@ -108,7 +108,7 @@ class FeatureCache:
 
     def get_graph(self, frame_ids: np.ndarray, pairs: np.ndarray):
         """The whole cached KeypointGraph (matchers without per-image features), or None if incomplete."""
-        from endomix.labels.sfm.keypoints import KeypointGraph
+        from endomix.features.keypoints import KeypointGraph
 
         feats = self._read_all(FEATURES_H5, [image_name(fr) for fr in frame_ids])
         if feats is None:
@@ -129,7 +129,7 @@ class FeatureCache:
 
     def put_graph(self, graph, frame_ids: np.ndarray, size: tuple[int, int]) -> None:
         """Store a whole KeypointGraph: keypoints per image (no descriptors), matches per pair."""
-        from endomix.labels.sfm.lightglue import Features
+        from endomix.features.lightglue import Features
 
         for fr, kp in zip(frame_ids, graph.keypoints, strict=True):
             self.put_features(int(fr), Features(kp, np.ones(len(kp), np.float32), None, size))

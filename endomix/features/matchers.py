@@ -4,7 +4,7 @@ Two kinds of matcher exist. A *dense* matcher (LoFTR, EndoMatcher) implements :c
 ``match(img0, img1, mask0, mask1) -> MatchResult`` for one pair (and optionally ``match_pairs`` to
 batch many); its per-pair coordinates are merged into per-image keypoints by
 ``keypoints.merge_dense_matches``. SIFT has native keypoints, so :class:`SiftMatcher` builds the
-:class:`~endomix.labels.sfm.keypoints.KeypointGraph` itself (``keypoint_graph``), and also offers the
+:class:`~endomix.features.keypoints.KeypointGraph` itself (``keypoint_graph``), and also offers the
 pairwise ``match`` for callers that want it.
 
 ``make_matcher(cfg)`` is the registry: ``sift``, ``disk-lightglue`` and ``aliked-lightglue``
@@ -30,9 +30,9 @@ from endomix.errors import InputError
 from endomix.geometry import erode_mask, inside_mask
 
 if TYPE_CHECKING:
-    from endomix.labels.sfm.cache import FeatureCache
+    from endomix.features.cache import FeatureCache
+    from endomix.features.keypoints import KeypointGraph
     from endomix.labels.sfm.config import SfmConfig
-    from endomix.labels.sfm.keypoints import KeypointGraph
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +187,7 @@ class SiftMatcher:
 
     @staticmethod
     def _graph(feats, pairs: np.ndarray, found) -> KeypointGraph:
-        from endomix.labels.sfm.keypoints import KeypointGraph, unique_one_to_one
+        from endomix.features.keypoints import KeypointGraph, unique_one_to_one
 
         matches, scores = [], []
         for m, s in found:
@@ -219,7 +219,7 @@ class HybridMatcher:
     def keypoint_graph(self, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray],
                        pairs: np.ndarray) -> KeypointGraph:
         """SIFT graph, with the learned matches of its weak pairs added."""
-        from endomix.labels.sfm.keypoints import KeypointGraph
+        from endomix.features.keypoints import KeypointGraph
 
         g = self.sift.keypoint_graph(frames, masks, pairs)
         weak = np.array([p for p, m in enumerate(g.matches) if self.all_pairs or len(m) < self.min_matches],
@@ -275,13 +275,13 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
     if cfg.matcher == "auto":
         raise InputError("matcher auto must be resolved first (matchers.choose_matcher)")
     if cfg.matcher in ("disk-lightglue", "aliked-lightglue"):
-        from endomix.labels.sfm.lightglue import LightGlueMatcher
+        from endomix.features.lightglue import LightGlueMatcher
 
         return LightGlueMatcher.from_config(cfg, device)
     if cfg.matcher in ("sift+disk-lightglue", "sift+aliked-lightglue"):
         from dataclasses import replace
 
-        from endomix.labels.sfm.lightglue import LightGlueMatcher
+        from endomix.features.lightglue import LightGlueMatcher
 
         learned = LightGlueMatcher.from_config(replace(cfg, matcher=cfg.matcher.split("+")[1]), device)
         return HybridMatcher(make_matcher(replace(cfg, matcher="sift")), learned, cfg.hybrid_min_sift_matches,
@@ -290,7 +290,7 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
         return SiftMatcher(cfg.sift_contrast, cfg.sift_max_keypoints, cfg.sift_ratio, cfg.sift_mutual,
                            cfg.mask_erode_px, cfg.sift_matching, cfg.sift_threads)
     if cfg.matcher == "loftr":
-        from endomix.labels.sfm.loftr import LoftrMatcher
+        from endomix.features.loftr import LoftrMatcher
 
         return LoftrMatcher.from_config(cfg, device)
     if cfg.matcher in _SEED_PROVIDERS or cfg.matcher in _SEED_FACTORIES:
@@ -349,7 +349,7 @@ def match_clip(matcher: object, frames: Sequence[np.ndarray], masks: Sequence[np
 
 def _match_clip(matcher: object, frames: Sequence[np.ndarray], masks: Sequence[np.ndarray], pairs: np.ndarray,
                 cell_px: float, erode_px: int) -> KeypointGraph:
-    from endomix.labels.sfm.keypoints import merge_dense_matches
+    from endomix.features.keypoints import merge_dense_matches
     from endomix.progress import progress
 
     if hasattr(matcher, "keypoint_graph"):
