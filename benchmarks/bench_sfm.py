@@ -63,7 +63,8 @@ def make_clip(sim_dir: Path, clip_dir: Path, frames: int, size: int, seed: int) 
 
 def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> None:
     from endomix.errors import EndomixError
-    from endomix.features.matchers import erode_mask, make_matcher, match_clip
+    from endomix.features.matchers import make_matcher, match_clip
+    from endomix.geometry import erode_mask
     from endomix.ingest.clips import load_clip
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
     from endomix.labels.sfm.config import SfmConfig
@@ -226,7 +227,7 @@ def _recipes(args) -> None:
 
 def compare_matching(clip_dir: Path, n: int, reps: int = 2) -> list[dict]:
     """SIFT matching of the first ``n`` frames' SfM pairs, ``opencv`` and ``batched`` alternately."""
-    from endomix.features.matchers import SiftMatcher
+    from endomix.features.sift import SiftMatcher
     from endomix.ingest.clips import load_clip
     from endomix.labels.sfm.pairs import sfm_pairs
 

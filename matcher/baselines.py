@@ -1,4 +1,4 @@
-"""Baselines for `endomix eval`: SIFT + FLANN (OpenCV) and LoFTR (kornia, through build-sfm's loftr.py).
+"""Baselines for `endomix eval`: SIFT + FLANN (OpenCV) and LoFTR (kornia, through endomix/features/loftr.py).
 
 Every method, EndoMatcher included, sees the same input: both images resized to ``size x size``
 (the model input of the paper's protocol, 384 by default) with their FOV masks; matches are mapped
@@ -130,7 +130,8 @@ class LoftrBaseline:
 
     def __init__(self, weights: str | None = None, random: bool = False, size: int = 384, device: str = "cpu",
                  min_conf: float = 0.2, download: bool = False, seed: int = 0):
-        from endomix.features.loftr import LoftrMatcher, load_loftr, resolve_device
+        from endomix.features.device import resolve_device
+        from endomix.features.loftr import LoftrMatcher, load_loftr
 
         model = load_loftr(weights, allow_random=random, download=download, min_conf=min_conf, seed=seed)
         self.size = size
@@ -166,8 +167,8 @@ class LightGlueBaseline:
 
     def __init__(self, features: str = "disk", weights: str | None = None, size: int = 384, device: str = "cpu",
                  max_keypoints: int = 2048, filter_threshold: float = 0.1):
+        from endomix.features.device import resolve_device
         from endomix.features.lightglue import LightGlueMatcher
-        from endomix.features.loftr import resolve_device
 
         self.size = size
         # erode_px 2: the same FOV erosion as the SIFT baseline

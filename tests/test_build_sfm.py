@@ -16,7 +16,7 @@ import pytest
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
 from endomix.features.keypoints import cell_ids, merge_dense_matches, unique_one_to_one
-from endomix.features.matchers import MatchResult
+from endomix.features.types import MatchResult
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.labels import affine_outliers, observed_near, occluded, project_with_distortion
 from endomix.labels.sfm.pairs import label_pairs, sfm_pairs
@@ -482,22 +482,14 @@ def test_doctor_reports_each_check_as_json():
     assert not w["ok"] and "/nonexistent/loftr.ckpt" in w["value"] and "--matcher sift" in w["advice"]
 
 
-def test_endomatcher_slot_is_looked_up_lazily():
-    import importlib
-
+def test_endomatcher_is_registered_by_the_cli():
+    """endomix.features never names matcher/: the CLI layer registers ``endomatcher`` at start-up."""
+    import endomix.cli  # noqa: F401 - start-up registers the seed matchers
     from endomix.errors import InputError
     from endomix.features.matchers import make_matcher
 
-    try:
-        has = hasattr(importlib.import_module("matcher.inference"), "EndoMatcherSeedMatcher")
-    except ImportError:
-        has = False
-    if has:
-        with pytest.raises(InputError, match="--checkpoint"):
-            make_matcher(SfmConfig(matcher="endomatcher"))
-    else:
-        with pytest.raises(InputError, match="provided by matcher.inference"):
-            make_matcher(SfmConfig(matcher="endomatcher", weights="x.pt"))
+    with pytest.raises(InputError, match="--checkpoint"):
+        make_matcher(SfmConfig(matcher="endomatcher"))
 
 
 def test_labels_package_does_not_import_matcher():
@@ -506,7 +498,13 @@ def test_labels_package_does_not_import_matcher():
     import subprocess
     import sys
 
-    code = ("import sys, endomix.features.matchers, endomix.labels.sfm.build; "
+    code = ("import sys, endomix.features.matchers, endomix.labels.sfm.build\n"
+            "from endomix.errors import InputError\n"
+            "from endomix.features.matchers import make_matcher\n"
+            "from endomix.labels.sfm.config import SfmConfig\n"
+            "try:\n    make_matcher(SfmConfig(matcher='endomatcher', weights='x.pt'))\n"
+            "except InputError as e:\n    assert 'endomix.cli' in str(e), e\n"
+            "else:\n    raise SystemExit('endomatcher built without the CLI registering it')\n"
             "print(sorted(m for m in sys.modules if m == 'matcher' or m.startswith('matcher.')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})

@@ -236,8 +236,8 @@ def test_bad_checkpoints_and_outputs_are_one_line_errors(tmp_path, bladder_frame
 
 
 def test_seed_matcher_loads_a_checkpoint(tmp_path, pair):
-    from endomix.features.matchers import DenseMatcher
-    from endomix.features.matchers import MatchResult as SfmMatchResult
+    from endomix.features.types import DenseMatcher
+    from endomix.features.types import MatchResult as SfmMatchResult
 
     ck = save_random_checkpoint(tmp_path / "rand.pt", img_size=64)
     m = EndoMatcherSeedMatcher(ck, device="cpu")

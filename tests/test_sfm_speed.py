@@ -31,7 +31,7 @@ def test_keyframe_pair_graph_keeps_the_window_and_thins_long_gaps():
 
 def test_batched_sift_matching_equals_opencv_bfmatcher(bladder_frames):
     """Same matches and scores as the two BFMatcher passes, on real cystoscopy frames."""
-    from endomix.features.matchers import SiftMatcher
+    from endomix.features.sift import SiftMatcher
 
     imgs = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in bladder_frames[:3]]
     mask = np.ones(imgs[0].shape[:2], bool)
@@ -59,7 +59,7 @@ def test_batched_sift_matching_equals_opencv_bfmatcher(bladder_frames):
 
 def test_batched_sift_matching_breaks_ties_like_bfmatcher():
     """Repeated source descriptors tie for their target: the mutual check keeps the first, as OpenCV."""
-    from endomix.features.matchers import SiftMatcher
+    from endomix.features.sift import SiftMatcher
 
     rng = np.random.default_rng(0)
     sm = SiftMatcher()

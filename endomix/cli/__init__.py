@@ -68,6 +68,28 @@ for _name in _COMMAND_MODULES:
     importlib.import_module(f"endomix.cli.{_name}").register(app)
 
 
+def _endomatcher_seed(cfg):
+    """build-sfm's ``--matcher endomatcher``: the trained model from matcher/, imported only when asked for."""
+    from endomix.errors import InputError
+
+    try:
+        from matcher.inference.seed import seed_matcher
+    except ImportError:
+        raise InputError("the endomatcher matcher needs a trained checkpoint and is provided by "
+                         "matcher.inference, which this install lacks; use --matcher loftr or sift") from None
+    return seed_matcher(cfg)
+
+
+def register_seed_matchers() -> None:
+    """Register the seed matchers that live above endomix.features (the EndoMatcher of matcher/)."""
+    from endomix.features.matchers import register_matcher
+
+    register_matcher("endomatcher", _endomatcher_seed)
+
+
+register_seed_matchers()
+
+
 def _escape_markup(typer_app: typer.Typer) -> None:
     """Escape Rich markup in every help text, so "[build_sfm]" or "[default]" is shown, not eaten as a tag.
 

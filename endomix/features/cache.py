@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from endomix.features.types import Features, KeypointGraph
+
 log = logging.getLogger(__name__)
 
 FEATURES_H5 = "features.h5"
@@ -87,9 +89,7 @@ class FeatureCache:
             return None
 
     def get_features(self, frame: int):
-        """The cached :class:`~endomix.features.lightglue.Features` of clip frame ``frame``, or None."""
-        from endomix.features.lightglue import Features
-
+        """The cached :class:`~endomix.features.types.Features` of clip frame ``frame``, or None."""
         d = self._read(FEATURES_H5, image_name(frame))
         if d is None or "descriptors" not in d:
             return None
@@ -108,8 +108,6 @@ class FeatureCache:
 
     def get_graph(self, frame_ids: np.ndarray, pairs: np.ndarray):
         """The whole cached KeypointGraph (matchers without per-image features), or None if incomplete."""
-        from endomix.features.keypoints import KeypointGraph
-
         feats = self._read_all(FEATURES_H5, [image_name(fr) for fr in frame_ids])
         if feats is None:
             return None
@@ -129,8 +127,6 @@ class FeatureCache:
 
     def put_graph(self, graph, frame_ids: np.ndarray, size: tuple[int, int]) -> None:
         """Store a whole KeypointGraph: keypoints per image (no descriptors), matches per pair."""
-        from endomix.features.lightglue import Features
-
         for fr, kp in zip(frame_ids, graph.keypoints, strict=True):
             self.put_features(int(fr), Features(kp, np.ones(len(kp), np.float32), None, size))
         for (a, b), m, sc in zip(graph.pairs, graph.matches, graph.scores, strict=True):

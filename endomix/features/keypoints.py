@@ -6,36 +6,16 @@ point gets slightly different coordinates in each of an image's pairs and no tra
 ``cell_px`` cells, makes one keypoint per occupied cell (the score-weighted mean of the coordinates
 that fell in it), maps each match to keypoint ids and keeps one-to-one matches per pair. Cell ids
 are integers (``cy * n_cols + cx``, int64), never float dictionary keys. SIFT keypoints are native
-and go straight into the same :class:`KeypointGraph`.
+and go straight into the same :class:`~endomix.features.types.KeypointGraph`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from endomix.features.matchers import MatchResult
+from endomix.features.types import KeypointGraph, MatchResult
 
-
-@dataclass
-class KeypointGraph:
-    """Keypoints per image and one-to-one matches per pair.
-
-    ``keypoints[i]`` is (N_i, 2) float32 in integer-centre pixels; ``pairs`` (P,2) int32 image
-    indices; ``matches[p]`` (M_p, 2) int64 keypoint indices into ``keypoints[pairs[p, 0]]`` and
-    ``keypoints[pairs[p, 1]]``; ``scores[p]`` (M_p,) float32.
-    """
-
-    keypoints: list[np.ndarray]
-    pairs: np.ndarray
-    matches: list[np.ndarray]
-    scores: list[np.ndarray]
-
-    @property
-    def num_matches(self) -> int:
-        """Total number of matches over all pairs."""
-        return int(sum(len(m) for m in self.matches))
+__all__ = ["KeypointGraph", "cell_ids", "merge_dense_matches", "unique_one_to_one"]
 
 
 def unique_one_to_one(k0: np.ndarray, k1: np.ndarray, scores: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ not use.
 
 A :class:`LightGlueMatcher` has native keypoints, like SIFT: each frame is detected once (FOV-masked:
 the strongest ``max_keypoints`` detections inside the eroded mask), every pair is matched by
-LightGlue, and the :class:`~endomix.features.keypoints.KeypointGraph` is built directly. Both
+LightGlue, and the :class:`~endomix.features.types.KeypointGraph` is built directly. Both
 detectors return keypoints with pixel centres at integer coordinates (DISK: integer pixels; ALIKED:
 ``(x + 1) / 2 * (W - 1)``), which is our convention, so nothing is shifted; frames larger than
 ``max_side`` are resized for the network and the keypoints mapped back.
@@ -21,39 +21,23 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.features.matchers import MatchResult
+from endomix.features.types import Features, KeypointGraph, MatchResult
 from endomix.geometry import erode_mask, inside_mask, scale_points
 from endomix.weights import resolve
 
 if TYPE_CHECKING:
     from endomix.features.cache import FeatureCache
-    from endomix.features.keypoints import KeypointGraph
 
 log = logging.getLogger(__name__)
 
 FEATURES = ("disk", "aliked")
 DESCRIPTOR_DIM = 128  # DISK and ALIKED-n16 both describe with 128 floats
-
-
-@dataclass
-class Features:
-    """One image's detections: (N,2) float32 keypoints (integer pixel centres), (N,) float32 scores,
-    (N,D) float32 L2-normalised descriptors, and the image size (width, height)."""
-
-    keypoints: np.ndarray
-    scores: np.ndarray
-    descriptors: np.ndarray
-    size: tuple[int, int]
-
-    def __len__(self) -> int:
-        return len(self.keypoints)
 
 
 def rename_lightglue_keys(sd: dict, n_layers: int = 9) -> dict:
@@ -270,7 +254,7 @@ class LightGlueMatcher:
 
         Frames in no pair get no keypoints.
         """
-        from endomix.features.keypoints import KeypointGraph, unique_one_to_one
+        from endomix.features.keypoints import unique_one_to_one
         from endomix.progress import progress
 
         n = len(frames)

@@ -22,8 +22,11 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError, MissingDependencyError
-from endomix.features.matchers import MatchResult
+from endomix.features.device import resolve_device
+from endomix.features.types import MatchResult
 from endomix.geometry import scale_points
+
+__all__ = ["LoftrMatcher", "find_weights", "load_loftr", "resolve_device", "weight_candidates"]
 
 log = logging.getLogger(__name__)
 
@@ -45,17 +48,6 @@ def find_weights(weights: str | os.PathLike | None = None) -> Path | None:
 
     r = find("loftr", weights)
     return r.files["model"] if r is not None else None
-
-
-def resolve_device(device: str) -> str:
-    """``auto`` -> ``cuda`` when a GPU is usable, else ``cpu``."""
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise InputError("device cuda was asked for but torch sees no GPU; use --device cpu (or auto)")
-    return device
 
 
 def _random_init(model, seed: int) -> None:

@@ -1,4 +1,5 @@
-"""Loading EndoMatcher for inference: device choice, checkpoint or preset, model input size."""
+"""Loading EndoMatcher for inference: checkpoint or preset, model input size (device choice:
+:func:`endomix.features.device.resolve_device`, re-exported here)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,12 @@ from typing import Any
 import torch
 
 from endomix.errors import InputError
+from endomix.features.device import resolve_device
 from matcher.inference.config import MatchConfig
 
+__all__ = ["load_model", "model_input_size", "resolve_device"]
+
 log = logging.getLogger(__name__)
-
-
-def resolve_device(device: str) -> str:
-    """'auto' -> 'cuda' when available, else 'cpu'; anything else as given (checked)."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"--device {device} asked for, but no CUDA GPU is available; use --device cpu")
-    return device
 
 
 def load_model(checkpoint: str | Path | None = None, preset: str | None = None, random_weights: bool = False,

@@ -1,4 +1,8 @@
-"""EndoMatcher as build-sfm's seed matcher; importing this module registers ``endomatcher``."""
+"""EndoMatcher as build-sfm's seed matcher (``--matcher endomatcher``).
+
+The CLI layer registers :func:`seed_matcher` under ``endomatcher`` at start-up
+(``endomix.features.matchers.register_matcher``); importing this module registers it too, for library use.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.features.matchers import MatchResult as SfmMatchResult
-from endomix.features.matchers import register_seed_matcher
+from endomix.features.matchers import register_matcher
+from endomix.features.types import MatchResult as SfmMatchResult
 from endomix.labels.sfm.config import SfmConfig
 from matcher.inference.config import MatchConfig
 from matcher.inference.models import load_model, model_input_size
@@ -41,11 +45,11 @@ class EndoMatcherSeedMatcher:
         return SfmMatchResult(r.xy0[keep], r.xy1[keep], r.scores[keep])
 
 
-def _seed_matcher(cfg: SfmConfig) -> EndoMatcherSeedMatcher:
+def seed_matcher(cfg: SfmConfig) -> EndoMatcherSeedMatcher:
     """build-sfm's factory for ``--matcher endomatcher``: the checkpoint is ``cfg.weights``."""
     if not cfg.weights:
         raise InputError("--matcher endomatcher needs --checkpoint PATH (a checkpoint from `endomix train`)")
     return EndoMatcherSeedMatcher(cfg.weights, device=cfg.device)
 
 
-register_seed_matcher("endomatcher", _seed_matcher)
+register_matcher("endomatcher", seed_matcher)

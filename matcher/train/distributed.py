@@ -13,6 +13,7 @@ import torch.distributed as tdist
 from torch import Tensor, nn
 
 from endomix.errors import InputError
+from endomix.features.device import resolve_device as one_device
 
 log = logging.getLogger(__name__)
 
@@ -36,16 +37,13 @@ class DistContext:
 
 
 def resolve_device(device: str, local_rank: int = 0) -> torch.device:
-    """``auto`` picks CUDA when present; ``cuda`` without a GPU is a user error."""
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda":
-        if not torch.cuda.is_available():
-            raise InputError("--device cuda but no CUDA GPU is visible; use --device cpu or auto")
+    """This rank's torch device by :func:`endomix.features.device.resolve_device` (``auto``, ``cpu`` or
+    ``cuda``); on CUDA, GPU ``local_rank`` is selected."""
+    if device not in ("auto", "cpu", "cuda"):
+        raise InputError(f"--device must be auto, cpu or cuda, got {device!r}")
+    if one_device(device) == "cuda":
         torch.cuda.set_device(local_rank)
         return torch.device("cuda", local_rank)
-    if device != "cpu":
-        raise InputError(f"--device must be auto, cpu or cuda, got {device!r}")
     return torch.device("cpu")
 
 

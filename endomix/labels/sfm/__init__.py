@@ -1,9 +1,10 @@
 """SfM labels: seed matches (LoFTR, SIFT, EndoMatcher) -> COLMAP -> back-projected correspondences.
 
-Modules: ``config`` (SfmConfig), ``pairs`` (pair graph), ``matchers`` (interface, SIFT, registry),
-``loftr`` (every kornia LoFTR call), ``keypoints`` (dense matches -> keypoints), ``colmap`` (every
-pycolmap call), ``labels`` (visibility, occlusion, RANSAC), ``build`` (per-clip pipeline and dataset
-build). See docs/sfm.md.
+Modules: ``config`` (SfmConfig), ``pairs`` (pair graph), ``intrinsics`` (K from the FOV),
+``shared_camera``, ``colmap`` (every pycolmap call), ``labels`` (visibility, occlusion, RANSAC),
+``refine`` and ``complete`` (track refinement and completion), ``build`` (per-clip pipeline and dataset
+build). The seed matchers (SIFT, LightGlue, LoFTR, their registry and cache) are in
+:mod:`endomix.features`. See docs/sfm.md.
 """
 
 from endomix.labels.sfm.config import SfmConfig

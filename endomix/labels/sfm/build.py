@@ -65,14 +65,14 @@ class ClipResult:
 def _device(cfg: SfmConfig) -> str:
     if cfg.matcher == "sift":
         return "cpu"
-    from endomix.features.loftr import resolve_device
+    from endomix.features.device import resolve_device
 
     return resolve_device(cfg.device)
 
 
 def resolve_seed(cfg: SfmConfig) -> tuple[SfmConfig, str, str]:
     """The config with ``auto`` resolved for this machine, the reason, and the device it runs on."""
-    from endomix.features.loftr import resolve_device
+    from endomix.features.device import resolve_device
 
     chosen, reason = choose_matcher(cfg, resolve_device(cfg.device))
     return chosen, reason, _device(chosen)
