@@ -64,7 +64,7 @@ def run_one(name: str, pairs: int, size: int, device: str, chunk: int) -> dict:
     data, source = load_pairs(pairs, size)
     masks = [(estimate_fov_mask(a), estimate_fov_mask(b)) for a, b in data]
     if name in BASELINES:
-        from matcher.baselines import LightGlueBaseline, LoftrBaseline
+        from matcher.eval.baselines import LightGlueBaseline, LoftrBaseline
 
         m = (LoftrBaseline(random=True, size=size, device=device) if name == "loftr"
              else LightGlueBaseline(name.split("-")[0], None, size, device))

@@ -1,4 +1,4 @@
-"""How far the interpolated label field (matcher.groundtruth, kind "labels") is from exact ground truth.
+"""How far the interpolated label field (matcher.eval.groundtruth, kind "labels") is from exact ground truth.
 
 On a simulated clip (exact depth and poses), ``--labels`` exact correspondences per pair (about the
 density of the bladder SfM labels) define the field; it is compared with the exact transfer at 3000
@@ -26,7 +26,7 @@ def main() -> None:
     a = ap.parse_args()
     from endomix.geometry import relative_pose
     from endomix.labels.readers import get_reader
-    from matcher.groundtruth import PairTruth, shared_grid
+    from matcher.eval.groundtruth import PairTruth, shared_grid
 
     seq = get_reader("generic")(a.sim)
     rng = np.random.default_rng(0)

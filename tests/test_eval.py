@@ -14,7 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from endomix.cli import app
-from matcher.evaluate import (
+from matcher.eval import (
     EndoMatcherMethod,
     EvalConfig,
     build_methods,
@@ -247,7 +247,7 @@ def test_mdpa_recovers_known_camera_motions(motion_labels):
     """Matches of a low-threshold SIFT on exact warps of one frame give every direction right. (The
     paper's default-threshold SIFT finds fewer than 8 matches on these frames: no prediction, as the
     paper's 1.1% MDPA for SIFT suggests.)"""
-    from matcher.baselines import SiftFlannMatcher
+    from matcher.eval.baselines import SiftFlannMatcher
 
     cfg = EvalConfig(input_size=128, warmup=False)
     rep = evaluate([SiftFlannMatcher(128, contrast=0.01), SiftFlannMatcher(128)], cfg, motion=[motion_labels])
@@ -321,7 +321,7 @@ def sim_clip(tmp_path_factory) -> Path:
 
 
 def _gt_methods(cfg: EvalConfig, trained_ckpt: Path) -> list:
-    from matcher.baselines import IdentityMatcher, SiftFlannMatcher
+    from matcher.eval.baselines import IdentityMatcher, SiftFlannMatcher
 
     mcfg = dataclasses.replace(cfg.match_config(), max_keypoints=500)
     trained, _ = load_model(trained_ckpt, device="cpu")

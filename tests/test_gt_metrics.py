@@ -1,4 +1,4 @@
-"""Ground truth and the metrics against it (matcher.groundtruth, matcher.gt_metrics), on constructed
+"""Ground truth and the metrics against it (matcher.eval.groundtruth, matcher.eval.metrics), on constructed
 inputs and on the analytic sphere scene, whose true correspondences have a closed form."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import pytest
 from scenes import K_SCENE, analytic_target, fov_circle, render_scene  # the analytic sphere scene
 
 from endomix.geometry import relative_pose
-from matcher.groundtruth import PairTruth, shared_grid
-from matcher.gt_metrics import (
+from matcher.eval.groundtruth import PairTruth, shared_grid
+from matcher.eval.metrics import (
     coverage,
     estimate_relative_pose,
     match_errors,

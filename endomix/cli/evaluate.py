@@ -84,7 +84,7 @@ def register(app: typer.Typer) -> None:
 
             from endomix.config import load_config
             from endomix.errors import InputError
-            from matcher.evaluate import EvalConfig, build_methods, evaluate
+            from matcher.eval import EvalConfig, build_methods, evaluate
 
             overrides = {"max_gap": max_gap, "input_size": size, "max_pairs": max_pairs, "device": device,
                          "match.mode": mode, "match.keypoints": keypoints, "match.chunk": chunk,

@@ -93,7 +93,7 @@ def register(app: typer.Typer) -> None:
             if method != "endomatcher":
                 if checkpoint is not None or random_weights:
                     raise InputError(f"--method {method} uses its own weights; drop --checkpoint/--random-weights")
-                from matcher.baselines import LightGlueBaseline
+                from matcher.eval.baselines import LightGlueBaseline
 
                 model = LightGlueBaseline(method.split("-")[0], None, cfg.input_size or 384, cfg.device)
                 info = {"method": method, **model.inner.weights_files}

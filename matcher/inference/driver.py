@@ -25,7 +25,7 @@ log = logging.getLogger(__name__)
 
 def _match_baseline(method: Any, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray,
                     cfg: MatchConfig) -> MatchResult:
-    """A baseline's matches (``method.match``, e.g. matcher.baselines.LightGlueBaseline), RANSAC as configured."""
+    """A baseline's matches (``method.match``, e.g. matcher.eval.baselines.LightGlueBaseline), RANSAC as configured."""
     r = method.match(img0, img1, mask0, mask1)
     if cfg.ransac:
         r.inliers = ransac_inliers(r.xy0, r.xy1, cfg.ransac_method, cfg.ransac_threshold, cfg.ransac_confidence,

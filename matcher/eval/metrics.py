@@ -4,7 +4,7 @@ Definitions (docs/evaluation.md, "Metrics against ground truth"):
 
 - the **error** of a match ``(x_s, x_t)`` is ``|| x_t - GT(x_s) ||`` in model-input pixels (both
   measured in the ``size x size`` input every method sees, as PCK); a match whose source point has
-  no ground truth (:meth:`matcher.groundtruth.PairTruth.transfer`) is *unscorable* and counted
+  no ground truth (:meth:`matcher.eval.groundtruth.PairTruth.transfer`) is *unscorable* and counted
   apart;
 - **precision@t** (t = 1, 3, 5 px): correct matches / scorable matches of a pair; a pair without
   any scorable match scores 0 (returning nothing is not rewarded);
@@ -28,7 +28,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from matcher.groundtruth import PairTruth, shared_grid
+from matcher.eval.groundtruth import PairTruth, shared_grid
 
 
 def match_errors(truth: PairTruth, xy0: np.ndarray, xy1: np.ndarray, size: int) -> np.ndarray:

@@ -74,7 +74,7 @@ class PairTruth:
         return out, ok
 
     def _homography(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from matcher.evaluate import project_h
+        from matcher.eval import project_h
 
         out = project_h(np.asarray(self.H, np.float64), xy)
         ok = np.isfinite(out).all(axis=1)

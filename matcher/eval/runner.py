@@ -13,7 +13,7 @@ Metrics, by what the data holds (definitions in docs/evaluation.md):
 - motion-direction labels: MDPA, the share of pairs whose direction predicted from the matches
   (:func:`predict_direction`) equals the label;
 - speed: FPS (pairs per second of matching) and FPS per 1K matches (FPS x N_pt / 1000);
-- against ground truth (:mod:`matcher.groundtruth`, :mod:`matcher.gt_metrics`), on every pair that has
+- against ground truth (:mod:`matcher.eval.groundtruth`, :mod:`matcher.eval.metrics`), on every pair that has
   it (``--data`` shards with homographies or labels, ``--depth`` sequences with depth and poses):
   precision ``P@1/3/5`` (model-input px), ``correct@3``, ``coverage`` (cells of 16 px), ``unscored``
   (percent of matches without ground truth), relative pose ``AUC@5/10/20`` (LoFTR's definition), PCK
@@ -22,7 +22,7 @@ Metrics, by what the data holds (definitions in docs/evaluation.md):
 
 Python API (stable; ``endomix eval --json`` prints the same keys)::
 
-    from matcher.evaluate import EvalConfig, build_methods, evaluate
+    from matcher.eval import EvalConfig, build_methods, evaluate
     cfg = EvalConfig(input_size=384)                     # all fields: docs/evaluation.md
     methods = build_methods(cfg, checkpoints=["best.pt"], sift=True)   # + identity row
     rep = evaluate(methods, cfg, datasets=["data/bladder-sfm"], depth=["sim/bronchus9"],
@@ -105,7 +105,7 @@ class EvalConfig:
     warmup: bool = True  # one untimed match per method before timing
     device: str = "auto"
     seed: int = 0
-    # Metrics against ground truth (matcher.gt_metrics; docs/evaluation.md).
+    # Metrics against ground truth (matcher.eval.metrics; docs/evaluation.md).
     precision_thresholds: tuple[float, ...] = (1.0, 3.0, 5.0)  # model-input px
     correct_threshold: float = 3.0  # correct@3 and coverage
     coverage_cell: float = 16.0  # model-input px (a 24 x 24 grid at 384)
@@ -362,7 +362,7 @@ def build_methods(cfg: EvalConfig, checkpoints: Sequence[str | Path] = (), rando
                   loftr_random: bool = False, learned: Sequence[str] = ()) -> list[Any]:
     """The methods of one evaluation, in row order: checkpoints, random EndoMatchers, SIFT, LoFTR, then
     ``learned`` (``disk`` / ``aliked``: DISK or ALIKED + LightGlue)."""
-    from matcher.baselines import LightGlueBaseline, LoftrBaseline, SiftFlannMatcher
+    from matcher.eval.baselines import LightGlueBaseline, LoftrBaseline, SiftFlannMatcher
 
     methods: list[Any] = []
     taken: set[str] = set()
@@ -386,7 +386,7 @@ def build_methods(cfg: EvalConfig, checkpoints: Sequence[str | Path] = (), rando
         raise InputError("no method to evaluate: pass --checkpoint CKPT (repeatable), --sift, --loftr, "
                          "--disk-lightglue and/or --aliked-lightglue")
     if cfg.identity:
-        from matcher.baselines import IdentityMatcher
+        from matcher.eval.baselines import IdentityMatcher
 
         methods.append(IdentityMatcher(cfg.input_size, cfg.identity_stride))
     return methods
@@ -478,7 +478,7 @@ def _score_truth(m: Any, timer: _Timer, acc: _Acc, truth: Any, img0: np.ndarray,
                  cfg: EvalConfig, meta: dict[str, Any], shared: np.ndarray, labels: np.ndarray,
                  png: Path | None) -> None:
     """Match one ground-truth pair with one method and add its record (and PCK) to ``acc``."""
-    from matcher.gt_metrics import coverage, match_errors, pose_error, precision
+    from matcher.eval.metrics import coverage, match_errors, pose_error, precision
 
     size = cfg.input_size
     r = timer(img0, img1, truth.mask_s, truth.mask_t)
@@ -518,7 +518,7 @@ def _score_truth(m: Any, timer: _Timer, acc: _Acc, truth: Any, img0: np.ndarray,
 
 def _eval_truth_pair(truth: Any, img0: np.ndarray, img1: np.ndarray, meta: dict[str, Any], methods: list[Any],
                      timers: list[_Timer], accs: list[_Acc], cfg: EvalConfig, png: Path | None) -> None:
-    from matcher.gt_metrics import shared_cells
+    from matcher.eval.metrics import shared_cells
 
     h, w = truth.mask_s.shape
     shared = shared_cells(truth, cfg.input_size, cfg.coverage_cell)
@@ -554,7 +554,7 @@ def _eval_sequence(folder: Path, methods: list[Any], timers: list[_Timer], accs:
 def _shard_truth(s: Any, cfg: EvalConfig) -> Any:
     """The ground truth of one shard pair: its homography, else its label field (None: no labels)."""
     from endomix.geometry import relative_pose
-    from matcher.groundtruth import PairTruth
+    from matcher.eval.groundtruth import PairTruth
 
     h, w = s.mask_s.shape
     pose = {}
@@ -611,7 +611,7 @@ def _eval_depth(folder: Path, methods: list[Any], timers: list[_Timer], accs: li
                 png: Path | None) -> int:
     from endomix.geometry import relative_pose
     from endomix.labels.readers import get_reader
-    from matcher.groundtruth import PairTruth
+    from matcher.eval.groundtruth import PairTruth
 
     seq = get_reader(cfg.depth_format)(Path(folder))
     pairs = depth_pairs(seq.n_frames, cfg)
@@ -662,7 +662,7 @@ def _eval_motion(label_file: Path, methods: list[Any], timers: list[_Timer], acc
 
 def gt_summary(records: Sequence[dict[str, Any]], cfg: EvalConfig) -> dict[str, Any]:
     """Ground-truth metrics over pair records: precision, correct@t, coverage, unscored share, pose AUC."""
-    from matcher.gt_metrics import pose_auc
+    from matcher.eval.metrics import pose_auc
 
     out: dict[str, Any] = {"gt_pairs": len(records)}
     for t in cfg.precision_thresholds:
