@@ -78,6 +78,16 @@ def scale_points(xy: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return np.stack([(xy[:, 0] + 0.5) * sx - 0.5, (xy[:, 1] + 0.5) * sy - 0.5], axis=1)
 
 
+def project_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Apply a 3x3 homography to (N, 2) points; points sent to infinity come back as inf."""
+    p = np.asarray(xy, np.float64) @ H[:, :2].T + H[:, 2]
+    w = p[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = p[:, :2] / w
+    out[~np.isfinite(out).all(axis=1) | (np.abs(w[:, 0]) < 1e-12)] = np.inf
+    return out
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle of a rotation matrix, in degrees."""
     c = (np.trace(R) - 1.0) / 2.0

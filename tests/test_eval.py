@@ -193,6 +193,34 @@ def test_exact_predictions_score_100(hom_sets):
     assert [b["gap"] for b in rep.buckets] == ["synthetic"] and rep.buckets[0]["gt_pairs"] == 4
 
 
+def test_rescoring_an_export_does_not_match_again(hom_sets, tmp_path):
+    """Export then score: scoring the exported matches again with other thresholds calls no matcher."""
+    from endomix.errors import InputError
+    from matcher.eval import score
+    from matcher.eval.baselines import SiftFlannMatcher
+
+    class Counting(SiftFlannMatcher):
+        calls = 0
+
+        def match(self, *args):
+            Counting.calls += 1
+            return super().match(*args)
+
+    cfg = EvalConfig(input_size=SIZE, warmup=False, device="cpu")
+    rep = evaluate([Counting(SIZE, contrast=0.01)], cfg, datasets=[hom_sets["held"]], export=tmp_path / "export")
+    assert Counting.calls == 4 and sorted(p.name for p in (tmp_path / "export").iterdir()) == ["index.json",
+                                                                                                "method0.npz"]
+    strict = dataclasses.replace(cfg, ransac_threshold=0.5, precision_thresholds=(0.5, 3.0), correct_threshold=0.5)
+    again, other = score(tmp_path / "export", cfg), score(tmp_path / "export", strict)
+    assert Counting.calls == 4  # nothing matched again
+    assert again.rows == rep.rows and again.details == rep.details
+    row, o = rep.rows[0], other.rows[0]
+    assert o["N_pt"] == row["N_pt"] and o["P@3"] == row["P@3"] and o["FPS"] == row["FPS"]
+    assert o["N_inlier"] <= row["N_inlier"] and o["P@0.5"] <= row["P@1"] and o["correct@0.5"] <= row["correct@3"]
+    with pytest.raises(InputError, match="other pairing settings"):
+        score(tmp_path / "export", dataclasses.replace(cfg, max_pairs=1))
+
+
 # ---------------------------------------------------------------- the three methods on real data
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from endomix.geometry import inside_mask
+from endomix.geometry import inside_mask, project_h
 
 
 @dataclass
@@ -74,8 +74,6 @@ class PairTruth:
         return out, ok
 
     def _homography(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from matcher.eval import project_h
-
         out = project_h(np.asarray(self.H, np.float64), xy)
         ok = np.isfinite(out).all(axis=1)
         ok[ok] = inside_mask(self.mask_t, out[ok])

@@ -1,4 +1,5 @@
-"""Metrics of matches against ground truth: precision, correct matches, coverage, relative pose AUC.
+"""Metrics of matches: the paper's KR and HEA, and against ground truth precision, correct matches,
+coverage, relative pose AUC (pure functions of matches, ground truth and thresholds).
 
 Definitions (docs/evaluation.md, "Metrics against ground truth"):
 
@@ -28,6 +29,8 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from endomix.errors import InputError
+from endomix.geometry import project_h
 from matcher.eval.groundtruth import PairTruth, shared_grid
 
 
@@ -141,3 +144,45 @@ def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = (5.0, 10.0, 
         y = np.concatenate([recall[:last], [recall[last - 1]]])
         out[f"AUC@{t:g}"] = 100.0 * float(np.trapezoid(y, x)) / t
     return out
+
+
+def keep_ratio(n_inlier: int, n_pt: int) -> float:
+    """KR in percent: 100 * N_inlier / N_pt (0 when there is no match)."""
+    return 100.0 * n_inlier / n_pt if n_pt > 0 else 0.0
+
+
+def homography_accuracy(H_est: np.ndarray | None, H_true: np.ndarray, mask: np.ndarray,
+                        thresholds: Sequence[float] = (3.0, 5.0)) -> dict[str, float]:
+    """HEA@t in percent: share of the reference image's FOV pixels (``mask`` true) whose projection by
+    ``H_est`` lies within t px of their projection by ``H_true``. A missing estimate scores 0."""
+    if H_est is None:
+        return {f"HEA@{t:g}": 0.0 for t in thresholds}
+    ys, xs = np.nonzero(np.asarray(mask, bool))
+    if len(xs) == 0:
+        raise InputError("HEA needs a non-empty FOV mask of the reference image")
+    pts = np.stack([xs, ys], axis=1).astype(np.float64)
+    err = np.linalg.norm(project_h(H_est, pts) - project_h(H_true, pts), axis=1)
+    err[~np.isfinite(err)] = np.inf
+    return {f"HEA@{t:g}": 100.0 * float(np.mean(err <= t)) for t in thresholds}
+
+
+def estimate_homography(xy0: np.ndarray, xy1: np.ndarray, threshold: float = 3.0, max_iters: int = 10000,
+                        confidence: float = 0.999) -> np.ndarray | None:
+    """cv2.findHomography with RANSAC on the matches; None with fewer than 4 or on failure."""
+    if len(xy0) < 4:
+        return None
+    H, _ = cv2.findHomography(np.asarray(xy0, np.float64), np.asarray(xy1, np.float64), cv2.RANSAC, threshold,
+                              maxIters=max_iters, confidence=confidence)
+    if H is None or not np.all(np.isfinite(H)):
+        return None
+    return H
+
+
+def gap_bucket(gap: int | None, buckets: Sequence[tuple[int, int]]) -> str:
+    """The bucket label of a frame gap: "1-5", ...; "synthetic" without a gap; "other" outside all."""
+    if gap is None:
+        return "synthetic"
+    for lo, hi in buckets:
+        if lo <= abs(gap) <= hi:
+            return f"{lo}-{hi}"
+    return "other"
