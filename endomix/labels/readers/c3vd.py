@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.labels.readers import (
+from endomix.labels.readers.common import (
     DepthSequence,
     depth_image_loader,
     frame_loader,

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
-from endomix.labels.readers import (
+from endomix.labels.readers.common import (
     DepthSequence,
     check_poses,
     frame_loader,
