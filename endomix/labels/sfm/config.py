@@ -208,7 +208,7 @@ class SfmConfig:
             raise InputError("complete_window must be >= 1, complete_max_shift_px > 0, complete_min_ncc in [-1, 1]")
         if self.min_registered < 2:
             raise InputError(f"min_registered must be >= 2, got {self.min_registered}")
-        from endomix.labels.sfm.intrinsics import parse_fov_range
+        from endomix.labels.sfm.fov_range import parse_fov_range
 
         parse_fov_range(self.fov_deg)
         if self.intrinsics_policy not in ("remap", "flag"):

@@ -25,28 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from endomix.errors import InputError
 from endomix.labels.sfm.colmap import distort_normalized
+from endomix.labels.sfm.fov_range import DEFAULT_FOV_DEG, parse_fov_range
 
-DEFAULT_FOV_DEG = (60.0, 170.0)
-
-
-def parse_fov_range(text: str | tuple[float, float] | list[float]) -> tuple[float, float]:
-    """``"MIN:MAX"`` (degrees) or a pair to a validated (min, max) tuple."""
-    if isinstance(text, str):
-        parts = text.split(":")
-        try:
-            vals = tuple(float(p) for p in parts)
-        except ValueError:
-            vals = ()
-        if len(vals) != 2:
-            raise InputError(f"--fov-deg must be MIN:MAX in degrees (e.g. 60:170), got {text!r}")
-    else:
-        vals = tuple(float(v) for v in text)
-    if len(vals) != 2 or not 0 < vals[0] < vals[1] < 180:
-        raise InputError(f"field-of-view range must be 0 < MIN < MAX < 180 degrees, got {text!r}")
-    return (vals[0], vals[1])
-
+__all__ = ["DEFAULT_FOV_DEG", "FocalPrior", "IntrinsicsLimits", "check_intrinsics", "focal_prior", "parse_fov_range"]
 
 @dataclass(frozen=True)
 class FocalPrior:
