@@ -168,3 +168,17 @@ def to_dict(cfg: Any) -> dict[str, Any]:
         return v
 
     return conv(cfg)
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps(..., default=json_default)``: NumPy scalars and arrays as Python numbers and lists,
+    anything else as its ``str``."""
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -15,6 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
+from endomix.config import json_default
 from endomix.errors import EndomixError
 
 Verbose = Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging and full tracebacks.")]
@@ -118,19 +119,7 @@ def finish_build(man: dict[str, Any], out: Any) -> None:
 
 def emit_json(obj: Any) -> None:
     """Write one JSON object on stdout."""
-    sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
-
-
-def _json_default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+    sys.stdout.write(json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
 def table(rows: list[dict[str, Any]], columns: list[str] | None = None) -> str:

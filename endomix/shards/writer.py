@@ -19,6 +19,7 @@ import cv2
 import h5py
 import numpy as np
 
+from endomix.config import json_default
 from endomix.errors import DiskFullError, InputError
 from endomix.imagefiles import printable
 from endomix.shards.format import FRAME_ENCODINGS, QUALITY_FIELDS, SCHEMA, SCHEMA_VERSION, ClipRecord
@@ -78,17 +79,7 @@ def _group(parent: h5py.Group, name: str) -> h5py.Group:
 
 
 def _attr_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, default=_json_default)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+    return json.dumps(obj, sort_keys=True, default=json_default)
 
 
 class ShardWriter:
