@@ -17,6 +17,18 @@ from endomix.features.types import KeypointGraph, MatchResult
 from endomix.geometry import erode_mask
 
 
+def detect_sift(img: np.ndarray, mask: np.ndarray, max_keypoints: int = 0, contrast: float = 0.04,
+                erode_px: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
+    """OpenCV SIFT on an RGB uint8 image inside ``mask`` eroded by ``erode_px``: (N,2) float32 keypoints
+    and (N,128) descriptors (None when nothing is found), one per orientation as OpenCV returns them."""
+    sift = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=contrast)
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    kps, des = sift.detectAndCompute(gray, erode_mask(mask, erode_px).astype(np.uint8) * 255)
+    if des is None or not kps:
+        return np.zeros((0, 2), np.float32), None
+    return np.array([k.pt for k in kps], np.float32), des
+
+
 class SiftMatcher:
     """OpenCV SIFT with a low contrast threshold, FOV-masked, ratio test, optional mutual check."""
 
@@ -36,13 +48,9 @@ class SiftMatcher:
 
     def detect(self, img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Keypoints (N,2) float32 and descriptors (N,128) float32, duplicates removed."""
-        sift = cv2.SIFT_create(nfeatures=self.max_keypoints, contrastThreshold=self.contrast)
-        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-        m = erode_mask(mask, self.erode_px).astype(np.uint8) * 255
-        kps, des = sift.detectAndCompute(gray, m)
-        if des is None or not kps:
+        xy, des = detect_sift(img, mask, self.max_keypoints, self.contrast, self.erode_px)
+        if des is None:
             return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
-        xy = np.array([k.pt for k in kps], np.float32)
         # OpenCV returns one keypoint per orientation at the same place: keep the first of each.
         _, first = np.unique(np.round(xy * 8).astype(np.int64), axis=0, return_index=True)
         first = np.sort(first)

@@ -45,12 +45,10 @@ class SiftFlannMatcher:
         self.erode_px = erode_px
 
     def _detect(self, img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        sift = cv2.SIFT_create(nfeatures=self.max_keypoints, contrastThreshold=self.contrast)
-        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-        kps, des = sift.detectAndCompute(gray, erode_mask(mask, self.erode_px).astype(np.uint8) * 255)
-        if des is None or not kps:
-            return np.zeros((0, 2), np.float32), None
-        return np.array([k.pt for k in kps], np.float32), des.astype(np.float32)
+        from endomix.features.sift import detect_sift
+
+        xy, des = detect_sift(img, mask, self.max_keypoints, self.contrast, self.erode_px)
+        return xy, None if des is None else des.astype(np.float32)
 
     def match(self, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> MatchResult:
         """Match one pair; coordinates in the original images."""
