@@ -14,7 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from endomix.cli import app
-from matcher.evaluate import (
+from matcher.eval import (
     EndoMatcherMethod,
     EvalConfig,
     build_methods,
@@ -193,6 +193,34 @@ def test_exact_predictions_score_100(hom_sets):
     assert [b["gap"] for b in rep.buckets] == ["synthetic"] and rep.buckets[0]["gt_pairs"] == 4
 
 
+def test_rescoring_an_export_does_not_match_again(hom_sets, tmp_path):
+    """Export then score: scoring the exported matches again with other thresholds calls no matcher."""
+    from endomix.errors import InputError
+    from matcher.eval import score
+    from matcher.eval.baselines import SiftFlannMatcher
+
+    class Counting(SiftFlannMatcher):
+        calls = 0
+
+        def match(self, *args):
+            Counting.calls += 1
+            return super().match(*args)
+
+    cfg = EvalConfig(input_size=SIZE, warmup=False, device="cpu")
+    rep = evaluate([Counting(SIZE, contrast=0.01)], cfg, datasets=[hom_sets["held"]], export=tmp_path / "export")
+    assert Counting.calls == 4 and sorted(p.name for p in (tmp_path / "export").iterdir()) == ["index.json",
+                                                                                                "method0.npz"]
+    strict = dataclasses.replace(cfg, ransac_threshold=0.5, precision_thresholds=(0.5, 3.0), correct_threshold=0.5)
+    again, other = score(tmp_path / "export", cfg), score(tmp_path / "export", strict)
+    assert Counting.calls == 4  # nothing matched again
+    assert again.rows == rep.rows and again.details == rep.details
+    row, o = rep.rows[0], other.rows[0]
+    assert o["N_pt"] == row["N_pt"] and o["P@3"] == row["P@3"] and o["FPS"] == row["FPS"]
+    assert o["N_inlier"] <= row["N_inlier"] and o["P@0.5"] <= row["P@1"] and o["correct@0.5"] <= row["correct@3"]
+    with pytest.raises(InputError, match="other pairing settings"):
+        score(tmp_path / "export", dataclasses.replace(cfg, max_pairs=1))
+
+
 # ---------------------------------------------------------------- the three methods on real data
 
 
@@ -247,7 +275,7 @@ def test_mdpa_recovers_known_camera_motions(motion_labels):
     """Matches of a low-threshold SIFT on exact warps of one frame give every direction right. (The
     paper's default-threshold SIFT finds fewer than 8 matches on these frames: no prediction, as the
     paper's 1.1% MDPA for SIFT suggests.)"""
-    from matcher.baselines import SiftFlannMatcher
+    from matcher.eval.baselines import SiftFlannMatcher
 
     cfg = EvalConfig(input_size=128, warmup=False)
     rep = evaluate([SiftFlannMatcher(128, contrast=0.01), SiftFlannMatcher(128)], cfg, motion=[motion_labels])
@@ -321,7 +349,7 @@ def sim_clip(tmp_path_factory) -> Path:
 
 
 def _gt_methods(cfg: EvalConfig, trained_ckpt: Path) -> list:
-    from matcher.baselines import IdentityMatcher, SiftFlannMatcher
+    from matcher.eval.baselines import IdentityMatcher, SiftFlannMatcher
 
     mcfg = dataclasses.replace(cfg.match_config(), max_keypoints=500)
     trained, _ = load_model(trained_ckpt, device="cpu")

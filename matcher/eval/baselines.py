@@ -1,4 +1,4 @@
-"""Baselines for `endomix eval`: SIFT + FLANN (OpenCV) and LoFTR (kornia, through build-sfm's loftr.py).
+"""Baselines for `endomix eval`: SIFT + FLANN (OpenCV) and LoFTR (kornia, through endomix/features/loftr.py).
 
 Every method, EndoMatcher included, sees the same input: both images resized to ``size x size``
 (the model input of the paper's protocol, 384 by default) with their FOV masks; matches are mapped
@@ -45,12 +45,10 @@ class SiftFlannMatcher:
         self.erode_px = erode_px
 
     def _detect(self, img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        sift = cv2.SIFT_create(nfeatures=self.max_keypoints, contrastThreshold=self.contrast)
-        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-        kps, des = sift.detectAndCompute(gray, erode_mask(mask, self.erode_px).astype(np.uint8) * 255)
-        if des is None or not kps:
-            return np.zeros((0, 2), np.float32), None
-        return np.array([k.pt for k in kps], np.float32), des.astype(np.float32)
+        from endomix.features.sift import detect_sift
+
+        xy, des = detect_sift(img, mask, self.max_keypoints, self.contrast, self.erode_px)
+        return xy, None if des is None else des.astype(np.float32)
 
     def match(self, img0: np.ndarray, img1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray) -> MatchResult:
         """Match one pair; coordinates in the original images."""
@@ -119,7 +117,7 @@ class IdentityMatcher:
 
 
 class LoftrBaseline:
-    """kornia LoFTR through :mod:`endomix.labels.sfm.loftr` (weights found as build-sfm finds them).
+    """kornia LoFTR through :mod:`endomix.features.loftr` (weights found as build-sfm finds them).
 
     One direction per pair, as the reference implementation reports; matches outside either FOV
     mask are dropped. ``random=True`` gives random weights: plumbing and speed only (logged).
@@ -130,7 +128,8 @@ class LoftrBaseline:
 
     def __init__(self, weights: str | None = None, random: bool = False, size: int = 384, device: str = "cpu",
                  min_conf: float = 0.2, download: bool = False, seed: int = 0):
-        from endomix.labels.sfm.loftr import LoftrMatcher, load_loftr, resolve_device
+        from endomix.features.device import resolve_device
+        from endomix.features.loftr import LoftrMatcher, load_loftr
 
         model = load_loftr(weights, allow_random=random, download=download, min_conf=min_conf, seed=seed)
         self.size = size
@@ -156,7 +155,7 @@ class LoftrBaseline:
 
 
 class LightGlueBaseline:
-    """DISK or ALIKED + LightGlue through :mod:`endomix.labels.sfm.lightglue` (weights as build-sfm finds them).
+    """DISK or ALIKED + LightGlue through :mod:`endomix.features.lightglue` (weights as build-sfm finds them).
 
     Same protocol as the other baselines: both images at ``size x size`` with their FOV masks,
     matches mapped back to the original pixels. Sparse: PCK is scored at its own matches.
@@ -166,8 +165,8 @@ class LightGlueBaseline:
 
     def __init__(self, features: str = "disk", weights: str | None = None, size: int = 384, device: str = "cpu",
                  max_keypoints: int = 2048, filter_threshold: float = 0.1):
-        from endomix.labels.sfm.lightglue import LightGlueMatcher
-        from endomix.labels.sfm.loftr import resolve_device
+        from endomix.features.device import resolve_device
+        from endomix.features.lightglue import LightGlueMatcher
 
         self.size = size
         # erode_px 2: the same FOV erosion as the SIFT baseline
