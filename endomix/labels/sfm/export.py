@@ -282,7 +282,7 @@ def export_hloc_clip(clip: SfmClip, cache: Path, model_dir: Path | None, out: Pa
     """
     import h5py
 
-    from endomix.labels.sfm.cache import FEATURES_H5, KEY_ATTR, MATCHES_H5
+    from endomix.features.cache import FEATURES_H5, KEY_ATTR, MATCHES_H5
 
     fin, min_ = cache / FEATURES_H5, cache / MATCHES_H5
     if not fin.is_file() or not min_.is_file():
