@@ -38,6 +38,14 @@ class AlignSettings:
     eps: float = 1e-4           # stop when the correlation changes by less than this (OpenCV's criterion)
     max_shift_px: float = 3.0   # only sizes the search window, as in refine.align_patch
     chunk: int = 2048           # candidates per tensor batch: bounds memory (about 30 MB at 17 px)
+    # Giving up early on alignments that cannot be trusted (their result is then NaN): moved farther
+    # than max_shift_px + give_up_margin_px from the start, or, after give_up_after iterations,
+    # correlating below give_up_ncc. OpenCV would run them to the iteration limit only for the
+    # caller to refuse them; on the simulator they are most of the iterations (docs/sfm.md,
+    # "Batched alignment"). None: never.
+    give_up_margin_px: float | None = 2.0
+    give_up_ncc: float | None = None
+    give_up_after: int = 10
 
 
 def resolve_device(device: str | None) -> torch.device:
@@ -96,38 +104,20 @@ def _monomials(S: int, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     return (torch.from_numpy(m6.astype(np.float32)).to(dev), torch.from_numpy(m3.astype(np.float32)).to(dev))
 
 
-def _hessian(q: torch.Tensor) -> torch.Tensor:
-    """(m,6,6) J^T J from ``q`` (m,3,6): the products gx^2, gx gy, gy^2 contracted with the monomials.
-    Parameter order (OpenCV's): p = [a11, a21, a12, a22, tx, ty], Jacobian columns
-    [gx X, gy X, gx Y, gy Y, gx, gy]."""
-    xx, xy, yy = q[:, 0], q[:, 1], q[:, 2]          # each (m,6) over [X^2, XY, Y^2, X, Y, 1]
-    # column k of J = g_k * w_k with g = (gx, gy, gx, gy, gx, gy) and w = (X, X, Y, Y, 1, 1)
+def _hessian_index() -> torch.Tensor:
+    """(36,) where each entry of J^T J lies in the flattened (3,6) products of :func:`_align_chunk`:
+    parameter order p = [a11, a21, a12, a22, tx, ty] (OpenCV's), Jacobian column k = g_k w_k with
+    g = (gx, gy, gx, gy, gx, gy) and w = (X, X, Y, Y, 1, 1)."""
     g = [0, 1, 0, 1, 0, 1]
     w = ["X", "X", "Y", "Y", "1", "1"]
     mono = {("X", "X"): 0, ("X", "Y"): 1, ("Y", "X"): 1, ("Y", "Y"): 2, ("X", "1"): 3, ("1", "X"): 3,
             ("Y", "1"): 4, ("1", "Y"): 4, ("1", "1"): 5}
-    prod = {(0, 0): xx, (0, 1): xy, (1, 0): xy, (1, 1): yy}
-    rows = []
-    for i in range(6):
-        rows.append(torch.stack([prod[(g[i], g[j])][:, mono[(w[i], w[j])]] for j in range(6)], dim=1))
-    return torch.stack(rows, dim=1)
+    prod = {(0, 0): 0, (0, 1): 1, (1, 0): 1, (1, 1): 2}   # rows: gx^2, gx gy, gy^2
+    return torch.tensor([prod[(g[i], g[j])] * 6 + mono[(w[i], w[j])] for i in range(6) for j in range(6)])
 
 
-def _project(gx: torch.Tensor, gy: torch.Tensor, v: torch.Tensor, m3: torch.Tensor) -> torch.Tensor:
-    """(m,6) J^T v for the affine Jacobian, from (gx v, gy v) contracted with [X, Y, 1]."""
-    r = torch.matmul(torch.stack([gx * v, gy * v], dim=1), m3)   # (m,2,3): rows gx/gy, cols X/Y/1
-    return torch.stack([r[:, 0, 0], r[:, 1, 0], r[:, 0, 1], r[:, 1, 1], r[:, 0, 2], r[:, 1, 2]], dim=1)
-
-
-def _warp_positions(M: torch.Tensor, x: torch.Tensor, y: torch.Tensor,
-                    last: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Where ``warpAffine`` (INTER_LINEAR, WARP_INVERSE_MAP) samples the crop for template pixels
-    (x, y): (m,2,P), and OpenCV's mask: the nearest crop pixel lies inside ``[0, last]`` (m,P)."""
-    px = M[:, 0, 0, None] * x + M[:, 0, 1, None] * y + M[:, 0, 2, None]
-    py = M[:, 1, 0, None] * x + M[:, 1, 1, None] * y + M[:, 1, 2, None]
-    pos = torch.stack([px, py], dim=1)
-    near = torch.floor(pos + 0.5)
-    return pos, ((near >= 0) & (near <= last)).all(dim=1)
+# J^T v from the (4,3) products [gx v, gy v] x [X, Y, 1] of two vectors: p order as above
+_PROJ = torch.tensor([0, 3, 1, 4, 2, 5])
 
 
 def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, int], A: np.ndarray,
@@ -136,82 +126,86 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
     N, S = templates.shape[0], templates.shape[1]
     H, W = shape
     c = (S - 1) / 2.0
+    P = S * S
     r = window_radius(A, S, s.max_shift_px)
     xi = np.rint(x0[:, 0]).astype(np.int64)
     yi = np.rint(x0[:, 1]).astype(np.int64)
     inside = (xi - r >= 0) & (yi - r >= 0) & (xi + r < W) & (yi + r < H)
-    # the warp in the coordinates of the crop refine.align_patch cuts (float32, as OpenCV holds it):
-    # positions are rounded to warpAffine's 1/32 px grid there, then shifted by the crop's integer
-    # corner, so both sample the same points
-    off = np.stack([xi - r, yi - r], axis=1)
+    # the warp in the coordinates of the crop refine.align_patch cuts (float32, as OpenCV holds it);
+    # sampling positions are shifted by the crop's integer corner and normalised for grid_sample
+    off = np.stack([xi - r, yi - r], axis=1).astype(np.float64)
     t = x0 - off - np.einsum("nij,j->ni", A, np.array([c, c]))
-    warp = np.concatenate([A, t[:, :, None]], axis=2).astype(np.float32)
-    hi = (2 * r).astype(np.float64)      # the crop's last pixel, for OpenCV's mask
-    P = S * S
-    yy, xx = np.mgrid[0:S, 0:S]
-    gx_i = torch.from_numpy(xx.ravel().astype(np.float64)).to(dev)
-    gy_i = torch.from_numpy(yy.ravel().astype(np.float64)).to(dev)
-    m6, m3 = _monomials(S, dev)
-    tmpl_all = torch.from_numpy(np.ascontiguousarray(templates.reshape(N, P), dtype=np.float32)).to(dev)
-    scale = torch.tensor([2.0 / (W - 1), 2.0 / (H - 1)], dtype=torch.float64, device=dev).view(1, 2, 1)
+    M_t = torch.from_numpy(np.concatenate([A, t[:, :, None]], axis=2).astype(np.float32)).to(dev)
+    sc = np.array([2.0 / (W - 1), 2.0 / (H - 1)])
+    norm_t = torch.from_numpy((off * sc - 1.0).astype(np.float32)).to(dev).unsqueeze(-1)    # (N,2,1)
+    scale = torch.from_numpy(sc.astype(np.float32)).to(dev).view(1, 2, 1)
 
-    M_t = torch.from_numpy(warp).to(dev)
-    off_t = torch.from_numpy(off.astype(np.float64)).to(dev).unsqueeze(-1)
-    hi_t = torch.from_numpy(hi).to(dev).view(-1, 1, 1)
+    yy, xx = np.mgrid[0:S, 0:S]
+    grid = torch.from_numpy(np.stack([xx.ravel(), yy.ravel(), np.ones(P)]).astype(np.float32)).to(dev)  # (3,P)
+    m6, m3 = _monomials(S, dev)
+    hidx = _hessian_index().to(dev)
+    proj = _PROJ.to(dev)
+    T = torch.from_numpy(np.ascontiguousarray(templates.reshape(N, P), dtype=np.float32)).to(dev)
+    tz_all = T - T.mean(dim=1, keepdim=True)                       # the template, zero-mean: fixed
+    tn_all = torch.sqrt((tz_all.double() ** 2).sum(1))
+    start = torch.from_numpy(x0 - off).to(dev)                     # the centres' start, crop coordinates
+    cvec = torch.tensor([c, c, 1.0], dtype=torch.float32, device=dev)
+
     rho = torch.full((N,), -1.0, dtype=torch.float64, device=dev)
     last = torch.full((N,), -s.eps, dtype=torch.float64, device=dev)
-    failed = torch.zeros(N, dtype=torch.bool, device=dev)
-    act_t = torch.from_numpy(np.flatnonzero(inside)).to(dev)
+    failed = torch.from_numpy(~inside).to(dev)
+    act = torch.from_numpy(np.flatnonzero(inside)).to(dev)
     eye6 = torch.eye(6, dtype=torch.float64, device=dev)
-    for _ in range(s.iterations):
-        m = len(act_t)
+    for it in range(s.iterations):
+        m = len(act)
         if m == 0:
             break
-        M = M_t[act_t]                                              # (m,2,3) float32
-        pos, mask = _warp_positions(M.double(), gx_i, gy_i, hi_t[act_t])
-        g = ((pos + off_t[act_t]) * scale - 1.0).float().transpose(1, 2).reshape(1, m, P, 2)
+        M = M_t[act]                                               # (m,2,3)
+        pos = torch.matmul(M, grid)                                 # (m,2,P), crop pixels
+        # OpenCV masks template pixels mapped outside its crop; they appear only once an alignment
+        # has moved about as far as the give-up margin, and here they are read from the frame
+        g = (pos * scale + norm_t[act]).transpose(1, 2).reshape(1, m, P, 2)
         v = torch.nn.functional.grid_sample(frame, g, mode="bilinear", padding_mode="zeros",
                                             align_corners=True)[0]   # (3,m,P)
-        mf = mask.to(torch.float32)
-        iw, gxw, gyw = v[0], v[1] * mf, v[2] * mf
-        tm = tmpl_all[act_t]
-        cnt = mf.sum(1)
-        safe = cnt.clamp(min=1)
-        i_mean = (iw * mf).sum(1) / safe
-        t_mean = (tm * mf).sum(1) / safe
-        izm = (iw - i_mean[:, None]) * mf
-        iz = torch.where(mask, izm, iw)                              # OpenCV subtracts on the mask only
-        tz = (tm - t_mean[:, None]) * mf
-        img_norm = torch.sqrt((izm * izm).sum(1).double())
-        tmp_norm = torch.sqrt((tz * tz).sum(1).double())
-        q = torch.matmul(torch.stack([gxw * gxw, gxw * gyw, gyw * gyw], dim=1), m6)   # (m,3,6)
-        Hs = _hessian(q.double())
-        ip = _project(gxw, gyw, iz, m3).double()
-        tp = _project(gxw, gyw, tz, m3).double()
+        iw, gx, gy = v[0], v[1], v[2]
+        tz = tz_all[act]
+        iz = iw - iw.mean(dim=1, keepdim=True)
+        img_norm = torch.sqrt((iz.double() ** 2).sum(1))
         corr = (tz * iz).sum(1).double()
-        a = act_t
-        last[a] = rho[a]
-        rho_a = corr / (img_norm * tmp_norm)
-        rho[a] = rho_a
-        fin = torch.isfinite(Hs).all(dim=2).all(dim=1)
+        Hs = torch.matmul(torch.stack([gx * gx, gx * gy, gy * gy], dim=1), m6).flatten(1)[:, hidx]
+        Hs = Hs.view(m, 6, 6).double()
+        pr = torch.matmul(torch.stack([gx * iz, gy * iz, gx * tz, gy * tz], dim=1), m3)   # (m,4,3)
+        ip = pr[:, :2].flatten(1)[:, proj].double()                 # J^T i
+        tp = pr[:, 2:].flatten(1)[:, proj].double()                 # J^T t
+        last[act] = rho[act]
+        rho_a = corr / (img_norm * tn_all[act])
+        rho[act] = rho_a
+        fin = torch.isfinite(Hs).flatten(1).all(dim=1)
         Hinv, info = torch.linalg.inv_ex(torch.where(fin[:, None, None], Hs, eye6))
-        ok_h = fin & (info == 0)
         iph = torch.bmm(Hinv, ip.unsqueeze(-1)).squeeze(-1)
         lam_n = img_norm ** 2 - (ip * iph).sum(1)
         lam_d = corr - (tp * iph).sum(1)
-        bad = ~torch.isfinite(rho_a) | (lam_d <= 0) | ~ok_h
+        bad = ~fin | (info != 0) | ~torch.isfinite(rho_a) | (lam_d <= 0)
         lam = lam_n / torch.where(bad, torch.ones_like(lam_d), lam_d)
-        err = lam.float()[:, None] * tz - iz
-        ep = _project(gxw, gyw, err, m3).double()
-        dp = torch.bmm(Hinv, ep.unsqueeze(-1)).squeeze(-1).float()
-        upd = torch.stack([dp[:, 0], dp[:, 2], dp[:, 4], dp[:, 1], dp[:, 3], dp[:, 5]], dim=1).view(-1, 2, 3)
+        # OpenCV's step: dp = H^-1 J^T (lambda t - i) = H^-1 (lambda J^T t - J^T i)
+        dp = torch.bmm(Hinv, (lam[:, None] * tp - ip).unsqueeze(-1)).squeeze(-1).float()
+        upd = dp[:, [0, 2, 4, 1, 3, 5]].view(-1, 2, 3)
         good = ~bad
-        M_t[a[good]] = M[good] + upd[good]
-        failed[a[bad]] = True
-        cont = good & ((rho_a - last[a]).abs() >= s.eps)
-        act_t = a[cont]
+        Mn = M + upd
+        M_t[act[good]] = Mn[good]
+        failed[act[bad]] = True
+        cont = good & ((rho_a - last[act]).abs() >= s.eps)
+        give_up = torch.zeros_like(cont)
+        if s.give_up_margin_px is not None:
+            centre = torch.matmul(Mn, cvec).double()
+            give_up |= (centre - start[act]).norm(dim=1) > s.max_shift_px + s.give_up_margin_px
+        if s.give_up_ncc is not None and it + 1 >= s.give_up_after:
+            give_up |= rho_a < s.give_up_ncc
+        give_up &= cont
+        failed[act[give_up]] = True
+        act = act[cont & ~give_up]
     Mf = M_t.cpu().numpy().astype(np.float64)
-    done = inside & ~failed.cpu().numpy()
+    done = ~failed.cpu().numpy()
     out_xy = np.full((N, 2), np.nan)
     out_cc = np.full(N, np.nan)
     out_xy[done] = Mf[done, :, :2] @ np.array([c, c]) + Mf[done, :, 2] + off[done]

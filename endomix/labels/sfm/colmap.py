@@ -552,7 +552,8 @@ def _adjust(rec, opts) -> None:
 
 def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bool,
                   max_reproj_error: float, keep: np.ndarray | None = None, iterations: int = 50,
-                  export_dir: str | Path | None = None, frames: list[np.ndarray] | None = None) -> SparseModel:
+                  export_dir: str | Path | None = None, frames: list[np.ndarray] | None = None,
+                  function_tolerance: float = 0.0) -> SparseModel:
     """Bundle adjustment of ``model`` with its observations replaced by ``track_xy`` (our convention,
     aligned with ``model.track_xy``; only those where ``keep``): poses, points and (unless
     ``fixed_intrinsics``) the focal length and distortion are refined, single-threaded (deterministic).
@@ -573,6 +574,9 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     opts.refine_principal_point = False
     opts.ceres.solver_options.num_threads = 1
     opts.ceres.solver_options.max_num_iterations = int(iterations)  # COLMAP's global BA: 50
+    # COLMAP's 0 runs every iteration; a positive value stops once the cost changes by less than it
+    # (relative), Ceres's own criterion
+    opts.ceres.solver_options.function_tolerance = float(function_tolerance)
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     id_to_frame = {int(f) + 1: int(f) for f in model.frame_ids}
     _adjust(rec, opts)

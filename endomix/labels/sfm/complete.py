@@ -28,12 +28,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from endomix.labels.sfm import colmap
-from endomix.labels.sfm.align import AlignSettings, align_many
+from endomix.labels.sfm.align import align_many
 from endomix.labels.sfm.colmap import SparseModel
 from endomix.labels.sfm.refine import (
     RefineSettings,
     _prepare,
     affines_between,
+    align_settings,
     point_neighbours,
     reference_observations,
     reference_patches,
@@ -107,8 +108,7 @@ def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.
         A = affines_between(model, pid, np.searchsorted(model.frame_ids, ref_frame[pid]), fi, a.neighbours,
                             neighbours)
         fid = model.frame_ids[fi]
-        new, cc = align_many(patches, pid, fid, A, x0, gray,
-                             AlignSettings(iterations=a.iterations, max_shift_px=a.max_shift_px), a.device,
+        new, cc = align_many(patches, pid, fid, A, x0, gray, align_settings(a), a.device,
                              a.threads, desc="complete tracks")
         ok = trusted_many(new, cc, x0, a, mask)
     else:

@@ -165,6 +165,15 @@ def trusted(new: np.ndarray, cc: float, x0: np.ndarray, s: RefineSettings, mask:
     return bool(trusted_many(new, np.array([cc]), x0, s, mask)[0])
 
 
+def align_settings(s: RefineSettings) -> AlignSettings:
+    """The batched aligner's settings for ``s``: it gives up on an alignment that has moved 2 px
+    beyond ``max_shift_px`` or, after 10 iterations, correlates 0.1 below ``min_ncc`` (both are
+    refused by :func:`trusted_many` in all but 0.7% of cases, measured against OpenCV on simulated
+    completion candidates: docs/sfm.md, "Batched alignment")."""
+    return AlignSettings(iterations=s.iterations, max_shift_px=s.max_shift_px, give_up_margin_px=2.0,
+                         give_up_ncc=s.min_ncc - 0.1, give_up_after=10)
+
+
 def reference_patches(gray: dict[int, np.ndarray], frames: np.ndarray, xy: np.ndarray, S: int) -> np.ndarray:
     """(N,S,S) float32: the patch of side ``S`` centred at ``xy[k]`` in ``gray[frames[k]]`` (bilinear,
     ``cv2.getRectSubPix``)."""
@@ -210,7 +219,7 @@ def refine_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.nd
     # each reference patch cut once, from the unrefined positions (references are never moved)
     patches = reference_patches(gray, model.track_frames[ref], xy[ref], S)
     new, cc = align_many(patches, tp[todo], model.track_frames[todo], A[todo], xy[todo], gray,
-                         AlignSettings(iterations=s.iterations, max_shift_px=s.max_shift_px), s.device,
+                         align_settings(s), s.device,
                          s.threads, desc="refine tracks")
     ncc[todo] = np.where(np.isfinite(cc), cc, np.nan)
     ok = trusted_many(new, cc, xy[todo], s, mask)
