@@ -491,3 +491,25 @@ def test_simulate_is_locked_and_overwrite_through_a_link_leaves_nothing(tmp_path
     long = tmp_path / ("x" * 248)
     simulate(long, cfg, threads=1)
     assert (long / "meta.json").is_file() and _leftovers(tmp_path) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# 6. The remaining items of issue 22
+# --------------------------------------------------------------------------------------------------
+
+
+def test_build_sfm_is_refused_before_any_work_while_another_holds_its_folder(sim6, tmp_path):
+    """The lock is taken first: no clipping, calibration or matching against the other run's live cache."""
+    import endomix.labels.sfm.build  # noqa: F401 - imported before the clock starts
+    from endomix.locking import output_lock
+
+    out = tmp_path / "out"
+    with output_lock(out):  # as a running build-sfm holds it
+        t0 = time.monotonic()
+        res = CliRunner().invoke(app, ["build-sfm", str(sim6 / "frames"), "--out", str(out), "--matcher", "sift"])
+        took = time.monotonic() - t0
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    assert len(errs) == 1 and "is being written by another endomix process" in errs[0], res.output
+    assert sorted(p.name for p in out.iterdir()) == [".lock"]  # no clips/, cache/, camera/ or shard
+    assert "seed matcher" not in res.output and took < 3, (took, res.output)

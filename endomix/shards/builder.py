@@ -18,6 +18,7 @@ import os
 import platform
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -155,21 +156,22 @@ def prepare_units(prepare: Callable[[Any, Any], None], units: list[Any], config:
 
 def build_dataset(out_dir: str | Path, units: list[Any], produce: Producer, config: Any, spec: BuildSpec,
                   executor: ExecutorConfig | None = None, extra_manifest: dict[str, Any] | None = None,
-                  prepare: Callable[[Any, Any], None] | None = None) -> dict[str, Any]:
+                  prepare: Callable[[Any, Any], None] | None = None, locked: bool = False) -> dict[str, Any]:
     """Build (or finish building) a dataset in ``out_dir``; returns the manifest.
 
     Re-running with the same inputs and settings skips finished shards. Re-running into a folder
     built with different inputs or settings is refused rather than mixing two builds. ``prepare``
     (``prepare(unit, config)``, picklable) is a stage of the producer that only warms a cache the
     producer reads through; with ``executor.pipeline`` it runs for the next shard's units in side
-    processes while this shard is produced (:func:`endomix.executors.run_pipelined`).
+    processes while this shard is produced (:func:`endomix.executors.run_pipelined`). ``locked``: the
+    caller already holds :func:`~endomix.locking.output_lock` on ``out_dir`` (taken before its own work).
     """
     out = Path(out_dir)
     if not units:
         raise InputError("nothing to build: no inputs were found (check the paths you passed)")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder; choose another path")
-    with output_lock(out):
+    with nullcontext() if locked else output_lock(out):
         manifest = _build_locked(out, units, produce, config, spec, executor, prepare)
         if extra_manifest:
             manifest.update(extra_manifest)

@@ -454,6 +454,30 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
               keep_cache: bool = False, use_cache: bool = True) -> dict[str, Any]:
     """Build an SfM-labelled dataset from clip folders or clips roots; returns the manifest.
 
+    The output folder is locked before any work (clipping, calibration, matching): a second build
+    into it is refused at once, not after redoing the work against the first one's live cache.
+    """
+    from endomix.locking import LOCK_NAME, output_lock
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a folder; choose another path")
+    created = not out.exists()
+    with output_lock(out):
+        try:
+            return _build_sfm(clips, out, cfg, executor, cache_dir, keep_cache, use_cache)
+        except BaseException:
+            # a folder this run created and left empty (bad inputs) is not left behind, lock file and all
+            if created and [p.name for p in out.iterdir()] == [LOCK_NAME]:
+                (out / LOCK_NAME).unlink()
+                out.rmdir()
+            raise
+
+
+def _build_sfm(clips: list[str | Path], out: Path, cfg: SfmConfig, executor: ExecutorConfig | None,
+               cache_dir: str | Path | None, keep_cache: bool, use_cache: bool) -> dict[str, Any]:
+    """:func:`build_sfm` under its output lock.
+
     ``matcher = "auto"`` is resolved once for this machine (logged; the choice and its reason go to
     the manifest's ``seed_matcher``). Seed caches live in ``cache_dir`` (default ``OUT/cache``), one
     folder per clip, and are removed when the clip's shard is complete unless ``keep_cache``.
@@ -502,7 +526,7 @@ def build_sfm(clips: list[str | Path], out: str | Path, cfg: SfmConfig,
     shared = share_cameras(loaded, units, cfg, out / CAMERA_DIR, producer.cache_dir, ex)
     man = build_dataset(out, units, produce_sfm, producer, spec, ex,
                         extra_manifest={"seed_matcher": seed_info, "shared_cameras": shared},
-                        prepare=prefetch_seed)
+                        prepare=prefetch_seed, locked=True)
     man = record_intrinsics(out, man)
     if use_cache and not keep_cache:
         from endomix.labels.sfm.cache import remove
