@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import pickle
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,25 +87,19 @@ def _numpy_safe_globals() -> list:
 
 def read_authors_file(path: str | Path) -> tuple[dict[str, Tensor], dict[str, Any]]:
     """Their checkpoint as (state dict without 'module.', meta), read with ``weights_only=True``."""
+    from endomix.weights import kind_of, load_torch_file
+
     p = Path(path)
     if not p.is_file():
         raise InputError(
             f"{p} not found; download the authors' checkpoint ({SOURCE}) and pass its path"
         )
-    try:
-        with torch.serialization.safe_globals(_numpy_safe_globals()):
-            obj = torch.load(p, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
-        what = found.group(1) if found else "a Python object"
-        raise InputError(
-            f"{p} needs pickled code ({what}) that a weights_only load refuses to run; on a machine you "
-            f"trust, re-save its tensors only: torch.save({{'model': torch.load(PATH, weights_only=False)"
-            f"['model']}}, 'clean.pth'), then import clean.pth"
-        ) from None
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is a user error here
-        raise InputError(f"cannot read {p}: {str(exc).splitlines()[0]}") from None
+    obj = load_torch_file(
+        p, "checkpoint", _numpy_safe_globals(),
+        code_advice="on a machine you trust, re-save its tensors only: torch.save({'model': torch.load(PATH, "
+                    "weights_only=False)['model']}, 'clean.pth'), then import clean.pth")
     meta: dict[str, Any] = {}
+    held = kind_of(obj)
     if isinstance(obj, dict):
         for key in ("epoch", "step", "validation"):
             v = obj.get(key)  # numpy float64 is a float subclass
@@ -114,10 +107,14 @@ def read_authors_file(path: str | Path) -> tuple[dict[str, Tensor], dict[str, An
                 meta[key] = int(v) if isinstance(v, int) else float(v)
         for key in ("model", "state_dict"):
             if isinstance(obj.get(key), dict):
+                held = f"{kind_of(obj[key])} in its {key!r} entry"
                 obj = obj[key]
                 break
     if not isinstance(obj, dict) or not obj or not all(isinstance(v, Tensor) for v in obj.values()):
-        raise InputError(f"{p} holds no state dict (expected {{'model': state_dict}} or a state dict)")
+        if isinstance(obj, dict) and obj:
+            held += " that are not all tensors"
+        raise InputError(f"{p} holds {held}, not a state dict (expected {{'model': state_dict}} or a state dict "
+                         f"of tensors); pass the authors' checkpoint ({SOURCE})")
     sd = dict(obj)
     if all(k.startswith("module.") for k in sd):  # their DataParallel wrapper
         sd = {k[len("module."):]: v for k, v in sd.items()}

@@ -513,3 +513,46 @@ def test_build_sfm_is_refused_before_any_work_while_another_holds_its_folder(sim
     assert len(errs) == 1 and "is being written by another endomix process" in errs[0], res.output
     assert sorted(p.name for p in out.iterdir()) == [".lock"]  # no clips/, cache/, camera/ or shard
     assert "seed matcher" not in res.output and took < 3, (took, res.output)
+
+
+def _evil_pickle(path: Path, marker: Path) -> Path:
+    """A torch file whose unpickling would run ``touch MARKER`` (a full load would; weights_only must not)."""
+    import torch
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    torch.save({"model": Evil()}, path)
+    return path
+
+
+@pytest.mark.parametrize("case, msg", [
+    ("empty", "is empty (0 bytes"),
+    ("list", "holds a list, not a state dict"),
+    ("empty-dict", "holds an empty dict, not a state dict"),
+    ("empty-model", "holds an empty dict in its 'model' entry, not a state dict"),
+    ("text", "is not a PyTorch weights file"),
+    ("random", "is not a PyTorch weights file"),
+    ("code", "needs pickled code (posix.system) that a weights_only load refuses to run (it was not run)"),
+])
+def test_import_weights_of_a_degenerate_checkpoint_is_one_line(tmp_path, case, msg):
+    import torch
+
+    src = tmp_path / f"{case}.pt"
+    marker = tmp_path / "MARKER"
+    if case == "empty":
+        src.write_bytes(b"")
+    elif case == "text":
+        src.write_text("hello, not a checkpoint\n")
+    elif case == "random":
+        src.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    elif case == "code":
+        _evil_pickle(src, marker)
+    else:
+        torch.save({"list": [1, 2], "empty-dict": {}, "empty-model": {"model": {}}}[case], src)
+    res = CliRunner().invoke(app, ["import-weights", str(src), "--out", str(tmp_path / "o.pt")])
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    assert len(errs) == 1 and msg in errs[0] and "unexpected" not in errs[0], res.output
+    assert not marker.exists() and not (tmp_path / "o.pt").exists()
