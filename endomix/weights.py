@@ -125,8 +125,12 @@ def describe(matcher: str, weights: str | os.PathLike | None = None) -> dict[str
     """One row for `endomix doctor`: matcher, ok, where (the folder found, or where it looked), advice."""
     r = find(matcher, weights)
     if r is not None:
-        return {"matcher": matcher, "ok": True, "where": f"{r.source}: {next(iter(r.files.values())).parent}",
-                "advice": ""}
+        where = f"{r.source}: {next(iter(r.files.values())).parent}"
+        why = unusable(r)
+        if why is not None:
+            return {"matcher": matcher, "ok": False, "where": f"unusable ({r.source}): {why}",
+                    "advice": f"replace the file(s): {HOW_TO_GET[matcher]}, or --weights PATH / ${WEIGHTS_ENV}"}
+        return {"matcher": matcher, "ok": True, "where": where, "advice": ""}
     looked = ", ".join(str(p) for _, p in candidate_dirs(matcher, weights)) or "nowhere"
     return {"matcher": matcher, "ok": False, "where": f"missing (looked in {looked})",
             "advice": f"{HOW_TO_GET[matcher]}, or --weights PATH / ${WEIGHTS_ENV}"}
@@ -184,3 +188,26 @@ def kind_of(obj: Any) -> str:
         return "an empty dict" if not obj else f"a dict of {len(obj)} entries"
     name = type(obj).__name__
     return f"{'an' if name[:1].lower() in 'aeiou' else 'a'} {name}"
+
+
+def unusable(r: Resolved) -> str | None:
+    """Why ``r``'s files are not usable weights of their matcher, or None when they are: each file is read
+    with ``weights_only=True`` (pickled code is refused, never run) and loaded into the matcher's model,
+    as a build would."""
+    from endomix.errors import EndomixError
+
+    try:
+        for f in r.files.values():
+            load_torch_file(f)
+        if r.matcher == "loftr":
+            from endomix.labels.sfm.loftr import load_loftr
+
+            load_loftr(str(r.files["model"]), download=False)
+        else:
+            from endomix.labels.sfm.lightglue import load_extractor, load_lightglue
+
+            load_extractor(r.matcher.split("-")[0], r.files["extractor"])
+            load_lightglue(r.files["lightglue"])
+    except EndomixError as exc:
+        return str(exc)
+    return None

@@ -556,3 +556,28 @@ def test_import_weights_of_a_degenerate_checkpoint_is_one_line(tmp_path, case, m
     errs = error_lines(res.output)
     assert len(errs) == 1 and msg in errs[0] and "unexpected" not in errs[0], res.output
     assert not marker.exists() and not (tmp_path / "o.pt").exists()
+
+
+@pytest.mark.parametrize("case", ["random", "code", "not-loftr"])
+def test_doctor_reports_a_bad_weights_file_as_unusable(tmp_path, case):
+    """--weights FILE is read weights_only and loaded into its matcher; a pickle of code is never run."""
+    import json
+
+    import torch
+
+    src = tmp_path / "w.ckpt"
+    marker = tmp_path / "MARKER"
+    if case == "random":
+        src.write_bytes(np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    elif case == "code":
+        _evil_pickle(src, marker)
+    else:
+        torch.save({"state_dict": {"a": torch.zeros(2)}}, src)  # loads, but is not LoFTR
+    res = CliRunner().invoke(app, ["doctor", "--json", "--weights", str(src)])
+    assert res.exit_code == 1, res.output
+    rows = {c["check"]: c for c in json.loads(res.output)["checks"]}
+    w = rows["loftr weights"]
+    assert not w["ok"] and w["value"].startswith("unusable (explicit): ") and str(src) in w["value"], w
+    assert {"random": "is not a PyTorch weights file", "code": "needs pickled code (posix.system)",
+            "not-loftr": "could not be loaded"}[case] in w["value"], w
+    assert not marker.exists()
