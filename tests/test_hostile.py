@@ -581,3 +581,32 @@ def test_doctor_reports_a_bad_weights_file_as_unusable(tmp_path, case):
     assert {"random": "is not a PyTorch weights file", "code": "needs pickled code (posix.system)",
             "not-loftr": "could not be loaded"}[case] in w["value"], w
     assert not marker.exists()
+
+
+@pytest.mark.parametrize("case", ["zero-pairs", "zero-shards", "empty-folder"])
+def test_stats_of_an_empty_dataset_exits_non_zero(small_dataset, tmp_path, case):
+    import json
+
+    from endomix.shards.builder import BuildSpec, build_dataset
+    from tests.test_shards import produce
+
+    d = tmp_path / "e"
+    if case == "empty-folder":
+        d.mkdir()
+    else:
+        spec = BuildSpec("test", {"domain": "dom"}, 0, units_per_shard=3)
+        build_dataset(d, [{"id": "bad1"}, {"id": "bad2"}], produce, {"domain": "dom"}, spec)
+        if case == "zero-shards":
+            man = json.loads((d / "manifest.json").read_text())
+            for s in man["shards"]:
+                (d / s["file"]).unlink()
+            man["shards"] = []
+            (d / "manifest.json").write_text(json.dumps(man))
+    res = CliRunner().invoke(app, ["stats", str(d)])
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    want = "no manifest.json" if case == "empty-folder" else f"{d} is empty: it holds no pairs"
+    assert len(errs) == 1 and want in errs[0] and "Traceback" not in res.output, res.output
+    # Beside a dataset that holds pairs: its numbers are printed, and the command still fails.
+    res = CliRunner().invoke(app, ["stats", str(small_dataset), str(d)])
+    assert res.exit_code == 2 and "total" in res.output and "1 of 2 datasets failed" in res.output, res.output

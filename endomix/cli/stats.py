@@ -10,6 +10,12 @@ import typer
 from endomix.cli.common import JsonOut, Quiet, Verbose, emit_json, markdown_table, run, table
 
 
+def _empty(dataset: object, man: dict) -> str:
+    shards, fails = len(man.get("shards") or []), len(man.get("failures") or [])
+    return (f"{dataset} is empty: it holds no pairs ({shards} shard(s), {fails} failed input(s); see its "
+            "manifest's failures); rebuild it, or pass a dataset that holds pairs")
+
+
 def register(app: typer.Typer) -> None:
     @app.command("stats")
     def stats_cmd(
@@ -36,12 +42,15 @@ def register(app: typer.Typer) -> None:
                 stats_rows,
                 write_plots,
             )
-            from endomix.shards.reader import check_checksums
+            from endomix.shards.reader import check_checksums, load_manifest
 
             good, failed = [], []
             for d in datasets:  # one bad dataset must not hide the others' numbers
                 try:
                     check_checksums(d)
+                    man = load_manifest(d)
+                    if not (man.get("totals") or {}).get("pairs"):
+                        raise InputError(_empty(d, man))
                     good.append(d)
                 except EndomixError as exc:
                     failed.append({"dataset": str(d), "error": str(exc)})
@@ -49,6 +58,8 @@ def register(app: typer.Typer) -> None:
                 raise InputError(failed[0]["error"] if len(failed) == 1 else
                                  f"all {len(failed)} datasets failed; first: {failed[0]['error']}")
             stats = dataset_stats(good)
+            if not stats["total"]["pairs"]:  # a manifest that counts pairs its shards do not hold
+                raise InputError(_empty(", ".join(str(d) for d in good), {}))
             if plots is not None:
                 stats["plots"] = [str(p) for p in write_plots(good, plots)]
             stats["failed"] = failed
