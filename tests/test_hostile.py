@@ -610,3 +610,52 @@ def test_stats_of_an_empty_dataset_exits_non_zero(small_dataset, tmp_path, case)
     # Beside a dataset that holds pairs: its numbers are printed, and the command still fails.
     res = CliRunner().invoke(app, ["stats", str(small_dataset), str(d)])
     assert res.exit_code == 2 and "total" in res.output and "1 of 2 datasets failed" in res.output, res.output
+
+
+def _nan_label_producer(unit, rng, config):
+    """tests.test_shards.produce with one label value made non-finite (``config["bad"]``)."""
+    import dataclasses
+
+    from tests.test_shards import produce
+
+    rec = produce(unit, rng, config)[0]
+    H = np.tile(np.eye(3), (3, 1, 1))
+    K = np.stack([rec.K] * 3)
+    poses = np.array(rec.cam_from_world, dtype=np.float64)
+    if config["bad"] == "homography":
+        H[1, 0, 0] = np.nan
+    elif config["bad"] == "K":
+        K[2, 0, 0] = np.nan
+    elif config["bad"] == "pose":
+        poses[0, 0, 3] = np.inf
+    return [dataclasses.replace(rec, label_type="synthetic", homographies=H, K=K, cam_from_world=poses)]
+
+
+@pytest.mark.parametrize("bad, want", [
+    ("homography", "non-finite homographies in 1 pair(s), first pair 1 (frames 0-2)"),
+    ("K", "non-finite K (frame 2) in 2 pair(s), first pair 1 (frames 0-2)"),
+    ("pose", "non-finite cam_from_world (frame 0) in 2 pair(s), first pair 0 (frames 0-1)"),
+    ("corr", "non-finite correspondences (1) in 1 pair(s), first pair 2 (frames 1-2)"),
+])
+def test_verify_deep_flags_non_finite_labels_that_the_checksums_vouch_for(tmp_path, bad, want):
+    import json
+
+    import h5py
+
+    from endomix.shards.builder import BuildSpec, build_dataset
+    from endomix.shards.reader import sha256_file
+
+    d = tmp_path / "d"
+    spec = BuildSpec("test", {"domain": "dom", "bad": bad}, 0, units_per_shard=1)
+    build_dataset(d, [{"id": "c0"}], _nan_label_producer, {"domain": "dom", "bad": bad}, spec)
+    man = json.loads((d / "manifest.json").read_text())
+    shard = d / man["shards"][0]["file"]
+    if bad == "corr":  # the writer refuses non-finite correspondences: edit the file, re-record its checksum
+        with h5py.File(shard, "r+") as f:
+            f["clips"]["c0"]["corr"][5, 1] = np.nan  # the first row of pair 2 (pair 1 has none)
+        man["shards"][0].update(sha256=sha256_file(shard), bytes=shard.stat().st_size)
+        (d / "manifest.json").write_text(json.dumps(man))
+    assert sha256_file(shard) == man["shards"][0]["sha256"]  # the checksum matches the bad file
+    for args in (["verify", "--deep", str(d)], ["verify", str(d)]):
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code != 0 and f"shard-00000.h5:c0: {want}" in res.output, (args, res.output)

@@ -87,8 +87,10 @@ def _decode_clip(g, where: str) -> list[str]:
         if name not in g:
             continue
         a = g[name][()]
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            out.append(f"{where}: {name} must be finite {shape}, got {a.shape}")
+        if a.shape != shape:
+            out.append(f"{where}: {name} must be {shape}, got {a.shape}")
+        elif not np.all(np.isfinite(a)):
+            out.append(f"{where}: {name} holds non-finite values")
         elif name == "cam_from_world" and (not np.allclose(a[:, 3], [0, 0, 0, 1]) or not np.allclose(
                 a[:, :3, :3] @ a[:, :3, :3].transpose(0, 2, 1), np.eye(3), atol=1e-4)):
             out.append(f"{where}: cam_from_world is not a rigid transform")
@@ -118,15 +120,57 @@ def _check_clip(g, where: str, deep: bool) -> list[str]:
         out.append(f"{where}: pair frame index out of range")
     if "corr_quality" in g:
         out += _check_quality(g["corr_quality"], len(g["corr"]), where, deep)
+    if deep:
+        out += _non_finite_labels(g, where, pairs, offs)
     if deep and len(g["corr"]):
         c = g["corr"][()]
         h, w = int(g.attrs["height"]), int(g.attrs["width"])
-        if not np.all(np.isfinite(c)):
-            out.append(f"{where}: non-finite correspondences")
         lo, hi_x, hi_y = -0.5, w - 0.5, h - 0.5
-        bad = (c[:, [0, 2]] < lo) | (c[:, [0, 2]] > hi_x) | (c[:, [1, 3]] < lo) | (c[:, [1, 3]] > hi_y)
+        with np.errstate(invalid="ignore"):
+            bad = (c[:, [0, 2]] < lo) | (c[:, [0, 2]] > hi_x) | (c[:, [1, 3]] < lo) | (c[:, [1, 3]] > hi_y)
         if bad.any():
             out.append(f"{where}: {int(bad.any(axis=1).sum())} correspondences outside the image")
+    return out
+
+
+#: Label arrays checked for NaN and inf: one row per pair or per frame.
+_PER_PAIR = ("homographies",)
+_PER_FRAME = ("K", "cam_from_world", "distortion")
+
+
+def _non_finite_labels(g, where: str, pairs: np.ndarray, offs: np.ndarray) -> list[str]:
+    """Every non-finite value of the correspondences, homographies, K, poses and distortion, as problems
+    naming the pairs they label (a value read from the file: a matching checksum does not vouch for it)."""
+    out = []
+
+    def named(bad_pairs: np.ndarray) -> str:
+        i = int(bad_pairs[0])
+        return (f"{len(bad_pairs)} pair(s), first pair {i} (frames {int(pairs[i, 0])}-{int(pairs[i, 1])})")
+
+    if len(g["corr"]):
+        c = g["corr"][()]
+        rows = np.flatnonzero(~np.isfinite(c).all(axis=1))
+        if len(rows):
+            pair_of = np.unique(np.searchsorted(offs, rows, side="right") - 1)
+            out.append(f"{where}: non-finite correspondences ({len(rows)}) in {named(pair_of)}")
+    for name in (*_PER_PAIR, *_PER_FRAME):
+        if name not in g:
+            continue
+        a = np.asarray(g[name][()])
+        if a.dtype.kind not in "fiu" or a.ndim == 0:
+            out.append(f"{where}: {name} is not an array of numbers ({a.dtype}, shape {a.shape})")
+            continue
+        bad_rows = np.flatnonzero(~np.isfinite(a.reshape(len(a), -1)).all(axis=1))
+        if not len(bad_rows):
+            continue
+        if name in _PER_PAIR:
+            bad_pairs = bad_rows[bad_rows < len(pairs)]
+        else:
+            bad_pairs = np.flatnonzero(np.isin(pairs, bad_rows).any(axis=1)) if len(pairs) else bad_rows[:0]
+        what = f"non-finite {name}"
+        if name in _PER_FRAME:
+            what += f" (frame {int(bad_rows[0])}" + (f" and {len(bad_rows) - 1} more)" if len(bad_rows) > 1 else ")")
+        out.append(f"{where}: {what} in {named(bad_pairs)}" if len(bad_pairs) else f"{where}: {what}")
     return out
 
 
