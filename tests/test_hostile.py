@@ -659,3 +659,52 @@ def test_verify_deep_flags_non_finite_labels_that_the_checksums_vouch_for(tmp_pa
     for args in (["verify", "--deep", str(d)], ["verify", str(d)]):
         res = CliRunner().invoke(app, args)
         assert res.exit_code != 0 and f"shard-00000.h5:c0: {want}" in res.output, (args, res.output)
+
+
+# Sets the file-size limit like _CHILD, then runs the Python code in argv[3] (one writer, called directly).
+_CODE_CHILD = """
+import os, resource, signal, sys
+fsize, cwd = int(sys.argv[1]), sys.argv[2]
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+os.chdir(cwd)
+exec(sys.argv[3])
+"""
+
+
+@pytest.mark.parametrize("writer", [
+    "from endomix.labels.sfm.shared_camera import save_result; save_result(Path('camera/frames_000.json'), 'k', BIG)",
+    "from endomix.ingest.clips.write import _atomic_json; _atomic_json(Path('camera/clip.json'), BIG)",
+    "from endomix.shards.builder import _atomic_write; _atomic_write(Path('camera/manifest.json'), str(BIG))",
+    "from matcher.inference.results import save_png; save_png(Path('camera') / ('x' * 248 + '.png'), "
+    "np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))",
+], ids=["calibration", "clip-json", "manifest", "png-248"])
+def test_a_failed_small_write_leaves_no_temporary_file(tmp_path, writer):
+    """The JSON and PNG writers (a calibration's camera/.frames_*.json.tmp was seen left over) remove their
+    temporary file when the write fails: here past the file-size limit (EFBIG)."""
+    import subprocess
+
+    (tmp_path / "camera").mkdir()
+    code = ("import errno, numpy as np\nfrom pathlib import Path\nBIG = {'v': 'x' * 20000}\n"
+            f"try:\n    {writer}\nexcept OSError as exc:\n    print('errno', errno.errorcode[exc.errno])\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-c", _CODE_CHILD, "4096", str(tmp_path), code], env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "errno EFBIG" in res.stdout, res.stdout + res.stderr
+    assert [p.name for p in (tmp_path / "camera").iterdir()] == []
+
+
+def test_match_writes_248_char_names_and_refuses_a_name_over_255_in_one_line(bladder_frames, tmp_path):
+    """Temporary names stay under the 255-byte limit (hashed when the output's own name is long)."""
+    a, b = str(bladder_frames[0]), str(bladder_frames[1])
+    base = ["match", a, b, "--preset", "tiny", "--random-weights", "--size", "64", "-q"]
+    npz, png = tmp_path / ("m" * 244 + ".npz"), tmp_path / ("p" * 244 + ".png")  # 248 characters each
+    res = CliRunner().invoke(app, [*base, "--out", str(npz), "--png", str(png)])
+    assert res.exit_code == 0, res.output
+    assert npz.is_file() and png.is_file() and _leftovers(tmp_path) == []
+    for flag, name in (("--png", "q" * 296 + ".png"), ("--out", "n" * 296 + ".npz")):
+        res = CliRunner().invoke(app, [*base, flag, str(tmp_path / name)])
+        assert res.exit_code == 2, res.output
+        errs = error_lines(res.output)
+        assert len(errs) == 1 and "file name too long" in errs[0] and "Traceback" not in res.output, res.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([npz.name, png.name])

@@ -107,9 +107,10 @@ def register(app: typer.Typer) -> None:
                     "config": rep.config}
             if out is not None:
                 out.parent.mkdir(parents=True, exist_ok=True)
-                tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-                tmp.write_text(json.dumps(full, indent=2, sort_keys=True, default=str))
-                tmp.replace(out)
+                from endomix.paths import atomic_write, temp_path
+
+                atomic_write(out, json.dumps(full, indent=2, sort_keys=True, default=str),
+                             temp_path(out, str(os.getpid())))
             if json_out:
                 emit_json(full)
             else:

@@ -313,9 +313,10 @@ def build_source(src: MixSource, mix: Mix, out: Path, ex: ExecutorConfig) -> dic
 
 
 def _write_report(out: Path, report: dict[str, Any]) -> None:
-    tmp = out / (REPORT_NAME + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
-    tmp.replace(out / REPORT_NAME)
+    from endomix.paths import atomic_write
+
+    atomic_write(out / REPORT_NAME, json.dumps(report, indent=2, sort_keys=True, default=str),
+                 out / (REPORT_NAME + ".tmp"))
 
 
 def _start_ray(ex: ExecutorConfig) -> bool:

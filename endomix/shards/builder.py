@@ -29,6 +29,7 @@ from endomix import __version__
 from endomix.errors import DiskFullError, EndomixError, InputError
 from endomix.executors import ExecutorConfig, run_jobs, run_pipelined
 from endomix.locking import output_lock
+from endomix.paths import atomic_write
 from endomix.shards.format import MANIFEST_NAME, MANIFEST_SCHEMA, SCHEMA_VERSION, ClipRecord
 from endomix.shards.reader import open_shard, sha256_file
 from endomix.shards.writer import ShardWriter, disk_full, write_errno, write_failed
@@ -267,6 +268,4 @@ def _kept_shard(path: Path, manifest_sha: str | None) -> dict[str, Any] | None:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    atomic_write(path, text, path.with_name(path.name + ".tmp"))

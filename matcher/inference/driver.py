@@ -14,6 +14,7 @@ import torch
 
 from endomix.config import to_dict
 from endomix.errors import InputError
+from endomix.paths import atomic_write
 from matcher.inference.config import MatchConfig
 from matcher.inference.images import fov_mask_for, read_image, read_mask, sequence_images, sequence_pairs
 from matcher.inference.pair import match_pair
@@ -91,7 +92,6 @@ def match_files(model: Any, cfg: MatchConfig, images: list[Path] | None = None,
         out.mkdir(parents=True, exist_ok=True)
         summary = {"schema": "endomix.match_summary", "sequence": str(sequence), "max_gap": max_gap,
                    "config": to_dict(cfg), "weights": weights or {}, "pairs": rows}
-        tmp = out / f".summary.json.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
-        tmp.replace(out / "summary.json")
+        atomic_write(out / "summary.json", json.dumps(summary, indent=2, sort_keys=True, default=str),
+                     out / f".summary.json.{os.getpid()}.tmp")
     return rows

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.paths import atomic_write, temp_path
 
 
 @dataclass
@@ -72,7 +73,7 @@ def save_matches(path: str | Path, r: MatchResult, extra: dict[str, Any] | None 
         raise InputError(f"--out {out}: use a .npz or .h5 file name")
     out.parent.mkdir(parents=True, exist_ok=True)
     arrays = _result_arrays(r, extra)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    tmp = temp_path(out, str(os.getpid()))
     try:
         if suffix == ".npz":
             with open(tmp, "wb") as fh:
@@ -137,7 +138,4 @@ def save_png(path: str | Path, rgb: np.ndarray) -> Path:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise InputError(f"could not encode {out}")
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(out)
-    return out
+    return atomic_write(out, buf.tobytes(), temp_path(out, str(os.getpid())))

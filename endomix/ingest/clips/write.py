@@ -23,6 +23,7 @@ from endomix.ingest.decode import (
     FrameSource,
 )
 from endomix.ingest.fov import FovParams, FovResult, detect_fov, given_fov
+from endomix.paths import atomic_write
 from endomix.progress import progress
 
 log = logging.getLogger(__name__)
@@ -59,9 +60,7 @@ def _write_png(path: Path, rgb_or_gray: np.ndarray, compression: int) -> None:
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(obj, indent=2) + "\n")
 
 
 def _resize(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -700,7 +700,7 @@ def record_intrinsics(out: Path, man: dict[str, Any]) -> dict[str, Any]:
                              "camera_source": intr.get("camera_source", "per_clip"),
                              "video": intr.get("video"), "calibration_clips": intr.get("calibration_clips")}
     man = {**man, "intrinsics": cams, "suspect_clips": sorted(c for c, v in cams.items() if v["suspect"])}
-    tmp = out / (MANIFEST_NAME + ".tmp")
-    tmp.write_text(json.dumps(man, indent=2, sort_keys=True))
-    tmp.replace(out / MANIFEST_NAME)
+    from endomix.paths import atomic_write
+
+    atomic_write(out / MANIFEST_NAME, json.dumps(man, indent=2, sort_keys=True), out / (MANIFEST_NAME + ".tmp"))
     return man

@@ -393,9 +393,9 @@ def export_dataset(dataset: str | Path, fmt: str, out: str | Path, cache_dir: st
             failures.append({"clip": clip.clip_id, "error": str(exc)})
     index = {"schema": "endomix.export", "schema_version": 1, "format": fmt, "dataset": str(root.resolve()),
              "conventions": CONVENTIONS[fmt], "clips": entries, "failures": failures}
-    tmp = out / (INDEX_NAME + ".tmp")
-    tmp.write_text(json.dumps(index, indent=2, sort_keys=True))
-    tmp.replace(out / INDEX_NAME)
+    from endomix.paths import atomic_write
+
+    atomic_write(out / INDEX_NAME, json.dumps(index, indent=2, sort_keys=True), out / (INDEX_NAME + ".tmp"))
     if not entries:
         raise InputError(f"no clip could be exported ({len(failures)} failed); first: {failures[0]['error']}")
     return index

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -121,6 +120,6 @@ def load_result(path: Path, key: str) -> dict[str, Any] | None:
 def save_result(path: Path, key: str, result: dict[str, Any]) -> None:
     """Store a calibration result atomically (a temporary name, renamed when written)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps({"key": key, "result": result}, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    from endomix.paths import atomic_write
+
+    atomic_write(path, json.dumps({"key": key, "result": result}, indent=1, sort_keys=True))
