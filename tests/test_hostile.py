@@ -708,3 +708,33 @@ def test_match_writes_248_char_names_and_refuses_a_name_over_255_in_one_line(bla
         errs = error_lines(res.output)
         assert len(errs) == 1 and "file name too long" in errs[0] and "Traceback" not in res.output, res.output
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([npz.name, png.name])
+
+
+def test_build_depth_of_a_folder_whose_name_is_not_utf8(tmp_path):
+    """The folder name becomes the clip id (an HDF5 group name): undecodable bytes are stored as \\xNN."""
+    from endomix.shards.format import ClipRecord
+    from endomix.shards.reader import ShardDataset
+
+    src = os.fsencode(tmp_path) + b"/seq\xff\xfe"
+    os.makedirs(src + b"/frames")
+    for i in range(3):  # plain writes: OpenCV cannot be given such a path
+        ok, buf = cv2.imencode(".png", np.random.default_rng(i).integers(0, 256, (32, 32, 3), dtype=np.uint8))
+        with open(src + b"/frames/%06d.png" % i, "wb") as fh:
+            fh.write(buf.tobytes())
+    with open(src + b"/depth.npy", "wb") as fh:
+        np.save(fh, np.ones((3, 32, 32), np.float32))
+    with open(src + b"/cam_from_world.npy", "wb") as fh:
+        np.save(fh, np.tile(np.eye(4), (3, 1, 1)))
+    with open(src + b"/K.txt", "w") as fh:
+        fh.write("30 0 16 0 30 16 0 0 1\n")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["build-depth", os.fsdecode(src), "--format", "generic", "--out", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    ds = ShardDataset(out)
+    assert len(ds) == 3 and ds[0].clip_id == "seq\\xff\\xfe_c0000"
+    assert CliRunner().invoke(app, ["verify", str(out)]).exit_code == 0
+    # Any other producer handing the writer such an id gets one line, not an HDF5 UnicodeEncodeError.
+    rec = ClipRecord("bad\udcff", "d", "depth", [np.zeros((4, 4, 3), np.uint8)] * 2, [np.ones((4, 4), bool)] * 2,
+                     np.zeros((0, 2), int), [])
+    with pytest.raises(InputError, match=r"^clip id bad\\xff is not valid UTF-8"):
+        rec.validate()

@@ -31,6 +31,7 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.geometry import backproject, project, relative_pose, scale_intrinsics, scale_points, transform
+from endomix.imagefiles import printable
 from endomix.ingest.clips import output_size
 from endomix.shards.format import ClipRecord
 
@@ -274,9 +275,11 @@ def plan_units(sources: list[str | Path], cfg: DepthLabelConfig,
                 raise
             failures.append({"input": str(p), "error": str(exc)})
             continue
-        name, k = seq.name, 2
+        # the folder name is the clip id, an HDF5 group name (UTF-8): undecodable bytes become \xNN
+        base = printable(seq.name)
+        name, k = base, 2
         while name in used:  # two sources with one folder name must not share clip ids
-            name, k = f"{seq.name}-{k}", k + 1
+            name, k = f"{base}-{k}", k + 1
         used.add(name)
         n_chunks = max(1, int(np.ceil(seq.n_frames / cfg.frames_per_clip)))
         for c in range(n_chunks):

@@ -66,6 +66,12 @@ class ClipRecord:
         """Check shapes and types before anything is written."""
         if self.label_type not in LABEL_TYPES:
             raise InputError(f"label type must be one of {LABEL_TYPES}, got {self.label_type!r}")
+        try:
+            self.clip_id.encode("utf-8")
+        except UnicodeEncodeError:
+            shown = self.clip_id.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+            raise InputError(f"clip id {shown} is not valid UTF-8 (an HDF5 group name must be); "
+                             "rename the source file or folder it comes from") from None
         if not self.frames:
             raise InputError(f"clip {self.clip_id} has no frames")
         h, w = self.frames[0].shape[:2]
