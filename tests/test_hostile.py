@@ -491,3 +491,250 @@ def test_simulate_is_locked_and_overwrite_through_a_link_leaves_nothing(tmp_path
     long = tmp_path / ("x" * 248)
     simulate(long, cfg, threads=1)
     assert (long / "meta.json").is_file() and _leftovers(tmp_path) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# 6. The remaining items of issue 22
+# --------------------------------------------------------------------------------------------------
+
+
+def test_build_sfm_is_refused_before_any_work_while_another_holds_its_folder(sim6, tmp_path):
+    """The lock is taken first: no clipping, calibration or matching against the other run's live cache."""
+    import endomix.labels.sfm.build  # noqa: F401 - imported before the clock starts
+    from endomix.locking import output_lock
+
+    out = tmp_path / "out"
+    with output_lock(out):  # as a running build-sfm holds it
+        t0 = time.monotonic()
+        res = CliRunner().invoke(app, ["build-sfm", str(sim6 / "frames"), "--out", str(out), "--matcher", "sift"])
+        took = time.monotonic() - t0
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    assert len(errs) == 1 and "is being written by another endomix process" in errs[0], res.output
+    assert sorted(p.name for p in out.iterdir()) == [".lock"]  # no clips/, cache/, camera/ or shard
+    assert "seed matcher" not in res.output and took < 3, (took, res.output)
+
+
+def _evil_pickle(path: Path, marker: Path) -> Path:
+    """A torch file whose unpickling would run ``touch MARKER`` (a full load would; weights_only must not)."""
+    import torch
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    torch.save({"model": Evil()}, path)
+    return path
+
+
+@pytest.mark.parametrize("case, msg", [
+    ("empty", "is empty (0 bytes"),
+    ("list", "holds a list, not a state dict"),
+    ("empty-dict", "holds an empty dict, not a state dict"),
+    ("empty-model", "holds an empty dict in its 'model' entry, not a state dict"),
+    ("text", "is not a PyTorch weights file"),
+    ("random", "is not a PyTorch weights file"),
+    ("code", "needs pickled code (posix.system) that a weights_only load refuses to run (it was not run)"),
+])
+def test_import_weights_of_a_degenerate_checkpoint_is_one_line(tmp_path, case, msg):
+    import torch
+
+    src = tmp_path / f"{case}.pt"
+    marker = tmp_path / "MARKER"
+    if case == "empty":
+        src.write_bytes(b"")
+    elif case == "text":
+        src.write_text("hello, not a checkpoint\n")
+    elif case == "random":
+        src.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    elif case == "code":
+        _evil_pickle(src, marker)
+    else:
+        torch.save({"list": [1, 2], "empty-dict": {}, "empty-model": {"model": {}}}[case], src)
+    res = CliRunner().invoke(app, ["import-weights", str(src), "--out", str(tmp_path / "o.pt")])
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    assert len(errs) == 1 and msg in errs[0] and "unexpected" not in errs[0], res.output
+    assert not marker.exists() and not (tmp_path / "o.pt").exists()
+
+
+@pytest.mark.parametrize("case", ["random", "code", "not-loftr"])
+def test_doctor_reports_a_bad_weights_file_as_unusable(tmp_path, case):
+    """--weights FILE is read weights_only and loaded into its matcher; a pickle of code is never run."""
+    import json
+
+    import torch
+
+    src = tmp_path / "w.ckpt"
+    marker = tmp_path / "MARKER"
+    if case == "random":
+        src.write_bytes(np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    elif case == "code":
+        _evil_pickle(src, marker)
+    else:
+        torch.save({"state_dict": {"a": torch.zeros(2)}}, src)  # loads, but is not LoFTR
+    res = CliRunner().invoke(app, ["doctor", "--json", "--weights", str(src)])
+    assert res.exit_code == 1, res.output
+    rows = {c["check"]: c for c in json.loads(res.output)["checks"]}
+    w = rows["loftr weights"]
+    assert not w["ok"] and w["value"].startswith("unusable (explicit): ") and str(src) in w["value"], w
+    assert {"random": "is not a PyTorch weights file", "code": "needs pickled code (posix.system)",
+            "not-loftr": "could not be loaded"}[case] in w["value"], w
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("case", ["zero-pairs", "zero-shards", "empty-folder"])
+def test_stats_of_an_empty_dataset_exits_non_zero(small_dataset, tmp_path, case):
+    import json
+
+    from endomix.shards.builder import BuildSpec, build_dataset
+    from tests.test_shards import produce
+
+    d = tmp_path / "e"
+    if case == "empty-folder":
+        d.mkdir()
+    else:
+        spec = BuildSpec("test", {"domain": "dom"}, 0, units_per_shard=3)
+        build_dataset(d, [{"id": "bad1"}, {"id": "bad2"}], produce, {"domain": "dom"}, spec)
+        if case == "zero-shards":
+            man = json.loads((d / "manifest.json").read_text())
+            for s in man["shards"]:
+                (d / s["file"]).unlink()
+            man["shards"] = []
+            (d / "manifest.json").write_text(json.dumps(man))
+    res = CliRunner().invoke(app, ["stats", str(d)])
+    assert res.exit_code == 2, res.output
+    errs = error_lines(res.output)
+    want = "no manifest.json" if case == "empty-folder" else f"{d} is empty: it holds no pairs"
+    assert len(errs) == 1 and want in errs[0] and "Traceback" not in res.output, res.output
+    # Beside a dataset that holds pairs: its numbers are printed, and the command still fails.
+    res = CliRunner().invoke(app, ["stats", str(small_dataset), str(d)])
+    assert res.exit_code == 2 and "total" in res.output and "1 of 2 datasets failed" in res.output, res.output
+
+
+def _nan_label_producer(unit, rng, config):
+    """tests.test_shards.produce with one label value made non-finite (``config["bad"]``)."""
+    import dataclasses
+
+    from tests.test_shards import produce
+
+    rec = produce(unit, rng, config)[0]
+    H = np.tile(np.eye(3), (3, 1, 1))
+    K = np.stack([rec.K] * 3)
+    poses = np.array(rec.cam_from_world, dtype=np.float64)
+    if config["bad"] == "homography":
+        H[1, 0, 0] = np.nan
+    elif config["bad"] == "K":
+        K[2, 0, 0] = np.nan
+    elif config["bad"] == "pose":
+        poses[0, 0, 3] = np.inf
+    return [dataclasses.replace(rec, label_type="synthetic", homographies=H, K=K, cam_from_world=poses)]
+
+
+@pytest.mark.parametrize("bad, want", [
+    ("homography", "non-finite homographies in 1 pair(s), first pair 1 (frames 0-2)"),
+    ("K", "non-finite K (frame 2) in 2 pair(s), first pair 1 (frames 0-2)"),
+    ("pose", "non-finite cam_from_world (frame 0) in 2 pair(s), first pair 0 (frames 0-1)"),
+    ("corr", "non-finite correspondences (1) in 1 pair(s), first pair 2 (frames 1-2)"),
+])
+def test_verify_deep_flags_non_finite_labels_that_the_checksums_vouch_for(tmp_path, bad, want):
+    import json
+
+    import h5py
+
+    from endomix.shards.builder import BuildSpec, build_dataset
+    from endomix.shards.reader import sha256_file
+
+    d = tmp_path / "d"
+    spec = BuildSpec("test", {"domain": "dom", "bad": bad}, 0, units_per_shard=1)
+    build_dataset(d, [{"id": "c0"}], _nan_label_producer, {"domain": "dom", "bad": bad}, spec)
+    man = json.loads((d / "manifest.json").read_text())
+    shard = d / man["shards"][0]["file"]
+    if bad == "corr":  # the writer refuses non-finite correspondences: edit the file, re-record its checksum
+        with h5py.File(shard, "r+") as f:
+            f["clips"]["c0"]["corr"][5, 1] = np.nan  # the first row of pair 2 (pair 1 has none)
+        man["shards"][0].update(sha256=sha256_file(shard), bytes=shard.stat().st_size)
+        (d / "manifest.json").write_text(json.dumps(man))
+    assert sha256_file(shard) == man["shards"][0]["sha256"]  # the checksum matches the bad file
+    for args in (["verify", "--deep", str(d)], ["verify", str(d)]):
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code != 0 and f"shard-00000.h5:c0: {want}" in res.output, (args, res.output)
+
+
+# Sets the file-size limit like _CHILD, then runs the Python code in argv[3] (one writer, called directly).
+_CODE_CHILD = """
+import os, resource, signal, sys
+fsize, cwd = int(sys.argv[1]), sys.argv[2]
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+os.chdir(cwd)
+exec(sys.argv[3])
+"""
+
+
+@pytest.mark.parametrize("writer", [
+    "from endomix.labels.sfm.shared_camera import save_result; save_result(Path('camera/frames_000.json'), 'k', BIG)",
+    "from endomix.ingest.clips.write import _atomic_json; _atomic_json(Path('camera/clip.json'), BIG)",
+    "from endomix.shards.builder import _atomic_write; _atomic_write(Path('camera/manifest.json'), str(BIG))",
+    "from matcher.inference.results import save_png; save_png(Path('camera') / ('x' * 248 + '.png'), "
+    "np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))",
+], ids=["calibration", "clip-json", "manifest", "png-248"])
+def test_a_failed_small_write_leaves_no_temporary_file(tmp_path, writer):
+    """The JSON and PNG writers (a calibration's camera/.frames_*.json.tmp was seen left over) remove their
+    temporary file when the write fails: here past the file-size limit (EFBIG)."""
+    import subprocess
+
+    (tmp_path / "camera").mkdir()
+    code = ("import errno, numpy as np\nfrom pathlib import Path\nBIG = {'v': 'x' * 20000}\n"
+            f"try:\n    {writer}\nexcept OSError as exc:\n    print('errno', errno.errorcode[exc.errno])\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-c", _CODE_CHILD, "4096", str(tmp_path), code], env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "errno EFBIG" in res.stdout, res.stdout + res.stderr
+    assert [p.name for p in (tmp_path / "camera").iterdir()] == []
+
+
+def test_match_writes_248_char_names_and_refuses_a_name_over_255_in_one_line(bladder_frames, tmp_path):
+    """Temporary names stay under the 255-byte limit (hashed when the output's own name is long)."""
+    a, b = str(bladder_frames[0]), str(bladder_frames[1])
+    base = ["match", a, b, "--preset", "tiny", "--random-weights", "--size", "64", "-q"]
+    npz, png = tmp_path / ("m" * 244 + ".npz"), tmp_path / ("p" * 244 + ".png")  # 248 characters each
+    res = CliRunner().invoke(app, [*base, "--out", str(npz), "--png", str(png)])
+    assert res.exit_code == 0, res.output
+    assert npz.is_file() and png.is_file() and _leftovers(tmp_path) == []
+    for flag, name in (("--png", "q" * 296 + ".png"), ("--out", "n" * 296 + ".npz")):
+        res = CliRunner().invoke(app, [*base, flag, str(tmp_path / name)])
+        assert res.exit_code == 2, res.output
+        errs = error_lines(res.output)
+        assert len(errs) == 1 and "file name too long" in errs[0] and "Traceback" not in res.output, res.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([npz.name, png.name])
+
+
+def test_build_depth_of_a_folder_whose_name_is_not_utf8(tmp_path):
+    """The folder name becomes the clip id (an HDF5 group name): undecodable bytes are stored as \\xNN."""
+    from endomix.shards.format import ClipRecord
+    from endomix.shards.reader import ShardDataset
+
+    src = os.fsencode(tmp_path) + b"/seq\xff\xfe"
+    os.makedirs(src + b"/frames")
+    for i in range(3):  # plain writes: OpenCV cannot be given such a path
+        ok, buf = cv2.imencode(".png", np.random.default_rng(i).integers(0, 256, (32, 32, 3), dtype=np.uint8))
+        with open(src + b"/frames/%06d.png" % i, "wb") as fh:
+            fh.write(buf.tobytes())
+    with open(src + b"/depth.npy", "wb") as fh:
+        np.save(fh, np.ones((3, 32, 32), np.float32))
+    with open(src + b"/cam_from_world.npy", "wb") as fh:
+        np.save(fh, np.tile(np.eye(4), (3, 1, 1)))
+    with open(src + b"/K.txt", "w") as fh:
+        fh.write("30 0 16 0 30 16 0 0 1\n")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["build-depth", os.fsdecode(src), "--format", "generic", "--out", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    ds = ShardDataset(out)
+    assert len(ds) == 3 and ds[0].clip_id == "seq\\xff\\xfe_c0000"
+    assert CliRunner().invoke(app, ["verify", str(out)]).exit_code == 0
+    # Any other producer handing the writer such an id gets one line, not an HDF5 UnicodeEncodeError.
+    rec = ClipRecord("bad\udcff", "d", "depth", [np.zeros((4, 4, 3), np.uint8)] * 2, [np.ones((4, 4), bool)] * 2,
+                     np.zeros((0, 2), int), [])
+    with pytest.raises(InputError, match=r"^clip id bad\\xff is not valid UTF-8"):
+        rec.validate()
