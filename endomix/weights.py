@@ -200,11 +200,11 @@ def unusable(r: Resolved) -> str | None:
         for f in r.files.values():
             load_torch_file(f)
         if r.matcher == "loftr":
-            from endomix.labels.sfm.loftr import load_loftr
+            from endomix.features.loftr import load_loftr
 
             load_loftr(str(r.files["model"]), download=False)
         else:
-            from endomix.labels.sfm.lightglue import load_extractor, load_lightglue
+            from endomix.features.lightglue import load_extractor, load_lightglue
 
             load_extractor(r.matcher.split("-")[0], r.files["extractor"])
             load_lightglue(r.files["lightglue"])
