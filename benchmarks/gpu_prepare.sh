@@ -10,7 +10,7 @@ PY=${PY:-.venv/bin/python}  # .gpu/ and gpu_results/ are git-ignored
 mkdir -p .gpu/whl .gpu/weights
 "$PY" -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
-    -d .gpu/whl kornia==0.9.2 kornia_rs==0.2.0
+    -d .gpu/whl kornia==0.9.2 kornia_rs==0.2.0 pycolmap==4.2.1
 # The files endomix.weights resolves for DISK + LightGlue (the wheel's folder is found, never imported).
 PYTHONPATH="$PWD" "$PY" -c "
 import shutil

@@ -480,6 +480,11 @@ def test_doctor_reports_each_check_as_json():
     assert rows["pycolmap"]["ok"] and rows["pycolmap"]["value"].startswith("4.")
     w = rows["loftr weights"]
     assert not w["ok"] and "/nonexistent/loftr.ckpt" in w["value"] and "--matcher sift" in w["advice"]
+    # which stages a GPU would take (none here without CUDA)
+    import torch
+
+    gpu = rows["stages on the GPU"]["value"]
+    assert ("track refinement and completion alignment" in gpu) == torch.cuda.is_available(), gpu
 
 
 def test_endomatcher_is_registered_by_the_cli():

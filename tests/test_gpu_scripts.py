@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-CUDA exit; a GPU runs the benchmark")
-@pytest.mark.parametrize("script", ["gpu_train.py", "gpu_match.py"])
+@pytest.mark.parametrize("script", ["gpu_train.py", "gpu_match.py", "gpu_sfm.py"])
 def test_gpu_script_exits_with_one_line_without_cuda(script):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / script)], capture_output=True, text=True,

@@ -46,6 +46,15 @@ def matcher_checks(weights: str | None, cuda: bool) -> list[dict[str, Any]]:
     return rows
 
 
+def gpu_stages(cuda: bool) -> dict[str, Any]:
+    """Which build-sfm stages run on the GPU by default (``device = "auto"``) on this machine."""
+    gpu = ["learned seed matching (DISK / ALIKED + LightGlue, LoFTR)", "track refinement and completion alignment",
+           "training and dense matching"]
+    return {"check": "stages on the GPU", "ok": True,
+            "value": "; ".join(gpu) if cuda else "none (every stage on the CPU)",
+            "advice": "" if cuda else "with CUDA, seed matching, track alignment and training move to the GPU"}
+
+
 def checks(weights: str | None = None) -> list[dict[str, Any]]:
     """One row per check: name, ok, value, advice (empty when ok)."""
     rows: list[dict[str, Any]] = []
@@ -67,7 +76,9 @@ def checks(weights: str | None = None) -> list[dict[str, Any]]:
         v = _version(name)
         rows.append({"check": name if name != "cv2" else "opencv", "ok": v is not None,
                      "value": v or "missing", "advice": "" if v else advice})
-    rows += matcher_checks(weights, rows[1]["ok"] if len(rows) > 1 and rows[1]["check"] == "cuda" else False)
+    cuda = rows[1]["ok"] if len(rows) > 1 and rows[1]["check"] == "cuda" else False
+    rows += matcher_checks(weights, cuda)
+    rows.append(gpu_stages(cuda))
     free = shutil.disk_usage(Path.cwd()).free / 2**30
     rows.append({"check": "free disk (cwd)", "ok": free > 5, "value": f"{free:.1f} GiB",
                  "advice": "" if free > 5 else "under 5 GiB free: datasets of many clips need tens of GiB"})

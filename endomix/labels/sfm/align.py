@@ -218,9 +218,16 @@ def align_many(templates: np.ndarray, template_of: np.ndarray, frame_of: np.ndar
                threads: int = 1, desc: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`align_into_frame` for candidates into many frames: candidate ``k`` aligns template
     ``templates[template_of[k]]`` into ``images[frame_of[k]]`` (grey float32 frames; templates are
-    shared by index so that a point's patch is held once). Frames are processed one at a time in sorted order
-    and the result does not depend on ``threads`` (torch's intra-op threads for the call, restored
-    afterwards). Returns ``xy`` (N,2) and ``cc`` (N,), NaN where an alignment failed."""
+    shared by index so that a point's patch is held once). Returns ``xy`` (N,2) and ``cc`` (N,), NaN
+    where an alignment failed.
+
+    On the CPU, ``threads`` frames are aligned at once, each in one torch thread: the tensors of one
+    frame are small, and torch's own threads on them were 5x slower than one on a loaded 2-core
+    machine (docs/sfm.md, "Batched alignment"). Each frame's result depends on that frame alone and
+    lands in its own rows, so any thread count gives the same bytes.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     from endomix.progress import progress
 
     dev = resolve_device(device)
@@ -232,15 +239,22 @@ def align_many(templates: np.ndarray, template_of: np.ndarray, frame_of: np.ndar
     order = np.argsort(frame_of, kind="stable")
     fs, starts = np.unique(frame_of[order], return_index=True)
     bounds = np.append(starts, N)
-    before = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(threads)))
-    try:
+
+    def one(j: int) -> None:
+        idx = order[bounds[j]:bounds[j + 1]]
+        img = images[int(fs[j])]
         with torch.inference_mode():
-            for j in progress(range(len(fs)), desc=desc, total=len(fs)) if desc else range(len(fs)):
-                idx = order[bounds[j]:bounds[j + 1]]
-                img = images[int(fs[j])]
-                xy[idx], cc[idx] = align_into_frame(templates[template_of[idx]], frame_tensor(img, dev), img.shape,
-                                                    A[idx], x0[idx], s)
+            xy[idx], cc[idx] = align_into_frame(templates[template_of[idx]], frame_tensor(img, dev), img.shape,
+                                                A[idx], x0[idx], s)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        workers = 1 if dev.type == "cuda" else max(1, int(threads))
+        with ThreadPoolExecutor(workers) as ex:
+            jobs = ex.map(one, range(len(fs)))
+            for _ in (progress(jobs, desc=desc, total=len(fs)) if desc else jobs):
+                pass
     finally:
         torch.set_num_threads(before)
     return xy, cc

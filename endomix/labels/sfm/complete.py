@@ -143,7 +143,8 @@ def complete_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarra
                                               device=cfg.device))
     res = complete_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, cfg, s)
     out = colmap.bundle_adjust(res.model, res.model.track_xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
-                               export_dir=export_dir, frames=frames)
+                               export_dir=export_dir, frames=frames,
+                               function_tolerance=cfg.refine_ba_function_tolerance)
     stats = {**res.stats, "observations_kept": int(len(out.track_frames)),
              "points_before": int(len(model.points3D)), "points_after": int(len(out.points3D)),
              "reprojection_error_before": float(model.mean_reprojection_error),

@@ -110,6 +110,9 @@ class SfmConfig:
     refine_max_shift_px: float = 3.0      # an alignment moving an observation further is not trusted
     refine_min_ncc: float = 0.8           # ... nor one ending below this correlation
     refine_ba_max_error_px: float = 1.0   # observations reprojecting beyond this after the BA are removed
+    # the refinement and completion BAs stop once the cost changes by less than this (relative; COLMAP's
+    # 0 runs all 50 iterations): 1e-5 halves them for 0.01% of focal (docs/sfm.md, "Batched alignment")
+    refine_ba_function_tolerance: float = 1e-5
     # track completion after refinement (complete.py; docs/sfm.md "Track completion"): each point's
     # reference patch aligned into the frames within complete_window of its track where it projects,
     # usable, but was not detected; found ones become observations, then bundle adjustment again
@@ -202,6 +205,8 @@ class SfmConfig:
         if self.refine_patch_px < 5 or self.refine_patch_px % 2 == 0:
             raise InputError(f"refine_patch_px must be odd and >= 5 (the patch side at 384 px), got "
                              f"{self.refine_patch_px}")
+        if not 0 <= self.refine_ba_function_tolerance < 1:
+            raise InputError(f"refine_ba_function_tolerance must be in [0, 1), got {self.refine_ba_function_tolerance}")
         if self.refine_max_shift_px <= 0 or self.refine_ba_max_error_px <= 0 or not -1 <= self.refine_min_ncc <= 1:
             raise InputError("refine_max_shift_px and refine_ba_max_error_px must be > 0, refine_min_ncc in [-1, 1]")
         if self.complete_window < 1 or self.complete_max_shift_px <= 0 or not -1 <= self.complete_min_ncc <= 1:

@@ -18,6 +18,10 @@ keeps the original observation. All observations of a track then mark the refere
 point, the patch-based analogue of Pixel-Perfect SfM's featuremetric keypoint adjustment (Lindenberger
 et al., 2021). The caller re-runs bundle adjustment with the refined observations
 (``colmap.bundle_adjust``).
+
+The alignments run batched, every observation of a frame at once (``align.align_many``, on CUDA
+when present); :func:`align_patch`, one ``cv2.findTransformECC`` call, is the reference it is tested
+against (tests/test_align.py).
 """
 
 from __future__ import annotations
@@ -118,7 +122,7 @@ def _prepare(img: np.ndarray, s: RefineSettings) -> np.ndarray:
 
 def align_patch(template: np.ndarray, image: np.ndarray, A: np.ndarray, x0: np.ndarray,
                 s: RefineSettings) -> tuple[np.ndarray, float] | None:
-    """Where the template's centre lands in ``image`` after an affine ECC alignment started at the
+    """OpenCV's affine ECC for one patch, the reference of the batched aligner (``align.py``). Where the template's centre lands in ``image`` after an affine ECC alignment started at the
     linear map ``A`` centred on ``x0`` (pixels, integer centres), and the final correlation; None when
     ECC fails or the window leaves the image."""
     S = template.shape[0]
@@ -255,7 +259,8 @@ def refine_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray,
                        threads=cfg.label_threads, device=cfg.device)
     res = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, s)
     out = colmap.bundle_adjust(model, res.xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
-                               export_dir=export_dir, frames=frames)
+                               export_dir=export_dir, frames=frames,
+                               function_tolerance=cfg.refine_ba_function_tolerance)
     stats = {**res.stats, "points_before": int(len(model.points3D)), "points_after": int(len(out.points3D)),
              "reprojection_error_before": float(model.mean_reprojection_error),
              "reprojection_error_after": float(out.mean_reprojection_error)}
