@@ -67,16 +67,14 @@ def measured(args: list[str], checkout: Path, log: Path) -> dict:
 def quality(dataset: Path, sim: Path) -> dict:
     """Every label scored by ``endomix audit --ground-truth`` (this checkout's audit, for all rows)."""
     out = endomix(["audit", str(dataset), "--ground-truth", str(sim), "--json", "-q"], ROOT)
-    rep = json.loads(out[out.index("{"):])
-    clip = rep["clips"][0] if "clips" in rep else rep
-    return clip
+    return json.loads(out[out.index("{"):])
 
 
 def summary(audit: dict) -> dict:
     """The issue's figures from an audit report (keys as ``report/audit.py`` writes them)."""
     out = {}
     flat = json.dumps(audit)
-    for key in ("err_within_3px", "err_median", "focal_error"):
+    for key in ("err_within_3px", "err_median", "focal_rel_err"):
         m = re.search(rf'"{key}[a-z_]*": (-?[\d.eE+-]+)', flat)
         if m:
             out[key] = float(m.group(1))

@@ -139,6 +139,7 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
     sc = np.array([2.0 / (W - 1), 2.0 / (H - 1)])
     norm_t = torch.from_numpy((off * sc - 1.0).astype(np.float32)).to(dev).unsqueeze(-1)    # (N,2,1)
     scale = torch.from_numpy(sc.astype(np.float32)).to(dev).view(1, 2, 1)
+    last_px = torch.from_numpy((2 * r).astype(np.float32)).to(dev).view(-1, 1, 1)
 
     yy, xx = np.mgrid[0:S, 0:S]
     grid = torch.from_numpy(np.stack([xx.ravel(), yy.ravel(), np.ones(P)]).astype(np.float32)).to(dev)  # (3,P)
@@ -146,8 +147,6 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
     hidx = _hessian_index().to(dev)
     proj = _PROJ.to(dev)
     T = torch.from_numpy(np.ascontiguousarray(templates.reshape(N, P), dtype=np.float32)).to(dev)
-    tz_all = T - T.mean(dim=1, keepdim=True)                       # the template, zero-mean: fixed
-    tn_all = torch.sqrt((tz_all.double() ** 2).sum(1))
     start = torch.from_numpy(x0 - off).to(dev)                     # the centres' start, crop coordinates
     cvec = torch.tensor([c, c, 1.0], dtype=torch.float32, device=dev)
 
@@ -162,15 +161,24 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
             break
         M = M_t[act]                                               # (m,2,3)
         pos = torch.matmul(M, grid)                                 # (m,2,P), crop pixels
-        # OpenCV masks template pixels mapped outside its crop; they appear only once an alignment
-        # has moved about as far as the give-up margin, and here they are read from the frame
         g = (pos * scale + norm_t[act]).transpose(1, 2).reshape(1, m, P, 2)
         v = torch.nn.functional.grid_sample(frame, g, mode="bilinear", padding_mode="zeros",
                                             align_corners=True)[0]   # (3,m,P)
         iw, gx, gy = v[0], v[1], v[2]
-        tz = tz_all[act]
-        iz = iw - iw.mean(dim=1, keepdim=True)
-        img_norm = torch.sqrt((iz.double() ** 2).sum(1))
+        # OpenCV masks template pixels whose nearest crop pixel lies outside its crop (weak texture
+        # near a frame's dark border: without the mask 1.5% more decisions differ on the bladder)
+        near = torch.floor(pos + 0.5)
+        inside_px = ((near >= 0) & (near <= last_px[act])).all(dim=1)          # (m,P)
+        # (always the masked form, so that a candidate's arithmetic never depends on its chunk)
+        mf = inside_px.float()
+        cnt = mf.sum(1, keepdim=True).clamp(min=1)
+        gx, gy = gx * mf, gy * mf
+        tm = T[act]
+        tz = (tm - (tm * mf).sum(1, keepdim=True) / cnt) * mf
+        izm = (iw - (iw * mf).sum(1, keepdim=True) / cnt) * mf
+        iz = torch.where(inside_px, izm, iw)                       # OpenCV subtracts on the mask only
+        img_norm = torch.sqrt((izm.double() ** 2).sum(1))
+        tn = torch.sqrt((tz.double() ** 2).sum(1))
         corr = (tz * iz).sum(1).double()
         Hs = torch.matmul(torch.stack([gx * gx, gx * gy, gy * gy], dim=1), m6).flatten(1)[:, hidx]
         Hs = Hs.view(m, 6, 6).double()
@@ -178,7 +186,7 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
         ip = pr[:, :2].flatten(1)[:, proj].double()                 # J^T i
         tp = pr[:, 2:].flatten(1)[:, proj].double()                 # J^T t
         last[act] = rho[act]
-        rho_a = corr / (img_norm * tn_all[act])
+        rho_a = corr / (img_norm * tn)
         rho[act] = rho_a
         fin = torch.isfinite(Hs).flatten(1).all(dim=1)
         Hinv, info = torch.linalg.inv_ex(torch.where(fin[:, None, None], Hs, eye6))
