@@ -461,6 +461,27 @@ def _match_gt(clip: ClipData, gts: dict[Path, GroundTruth]) -> GroundTruth | Non
     raise InputError(f"clip {clip.clip_id}: its source {src!r} is under none of the --ground-truth folders")
 
 
+def focal_check_flag(focal: float, check: dict[str, Any]) -> str | None:
+    """The self-audit's flag from a build's focal check (``quality["intrinsics"]["focal_check"]``,
+    docs/sfm.md "Focal check"), or None: the clip does not determine its focal (independent
+    SIMPLE_PINHOLE self-calibrations disagree, or fewer than two mapped), or it does and the clip's
+    focal is more than the check's ``max_spread`` from theirs."""
+    tol = float(check.get("max_spread", 0.1))
+    fs = check.get("focals") or []
+    if not check.get("determined"):
+        got = ", ".join(f"{f:.1f}" for f in fs) or "none mapped"
+        return (f"focal not determined by the clip: SIMPLE_PINHOLE self-calibrations from "
+                f"{len(check.get('attempts', []))} initial focals gave {got} px"
+                + (f" (spread {check['spread']:.0%} > {tol:.0%})" if check.get("spread") is not None else "")
+                + f"; the focal {focal:.1f} px may be far off (pass --camera, or build it with other clips "
+                "of its video for a shared camera)")
+    rel = focal / float(check["median"]) - 1.0
+    if abs(rel) > tol:
+        return (f"focal {focal:.1f} px is {rel:+.0%} from the clip's own SIMPLE_PINHOLE self-calibrations "
+                f"({', '.join(f'{f:.1f}' for f in fs)} px; limit {tol:.0%})")
+    return None
+
+
 def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, Any]:
     """What a user can check without ground truth, for the pairs ``sel`` of one clip.
 
@@ -486,6 +507,12 @@ def self_audit(clip: ClipData, sel: np.ndarray, cfg: AuditConfig) -> dict[str, A
         flags.append("camera suspect: " + "; ".join(intr.get("reasons", [])))
     elif intr.get("status") in ("remapped_pinhole", "fixed_at_prior"):
         flags.append(f"camera {intr['status']}: self-calibration was implausible")
+    fc = intr.get("focal_check")
+    if fc and clip.K is not None:
+        out["focal_check"] = {k: fc.get(k) for k in ("median", "spread", "determined", "focals")}
+        flag = focal_check_flag(out["focal"], fc)
+        if flag:
+            flags.append(flag)
     n_clip = clip_frame_count(clip)
     if n_clip and len(clip.frame_ids) / n_clip < cfg.min_registered_ratio:
         flags.append(f"registered {len(clip.frame_ids)}/{n_clip} frames")

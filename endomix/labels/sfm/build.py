@@ -171,7 +171,7 @@ def seed_stage(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | No
 
 
 def _map(p: SeedStage, seed: int, export_dir: str | Path | None,
-         shared: dict[str, Any] | None) -> tuple[SparseModel, dict[str, Any]]:
+         shared: dict[str, Any] | None, check_focal: bool = True) -> tuple[SparseModel, dict[str, Any]]:
     """Map a prepared clip: with the video's shared camera held fixed when there is one (falling back
     to the clip's own self-calibration if that does not register enough frames), else with
     ``cfg.camera`` and :func:`trust_intrinsics`. ``intrinsics["camera_source"]`` says which."""
@@ -200,9 +200,98 @@ def _map(p: SeedStage, seed: int, export_dir: str | Path | None,
     model = reconstruct(p.graph, ids, w, h, camera, p.cfg, seed, export_dir, p.frames)
     model, info = trust_intrinsics(model, p.graph, camera, p.prior, p.cfg, seed, p.need, export_dir, p.frames)
     info["camera_source"] = "given" if camera.fixed else "per_clip"
+    if check_focal and p.cfg.focal_check_factors:
+        info["focal_check"] = focal_check(p, seed)
+        if not camera.fixed and info["status"] == "self_calibrated" and len(model.dist):
+            model, info = _drop_confounded_distortion(p, model, info, seed, export_dir)
     if fallback is not None:
         info.update(camera_source="per_clip_fallback", video=shared["video"], reasons=[fallback, *info["reasons"]])
     return model, info
+
+
+def _drop_confounded_distortion(p: SeedStage, model: SparseModel, info: dict[str, Any], seed: int,
+                                export_dir: str | Path | None) -> tuple[SparseModel, dict[str, Any]]:
+    """A self-calibrated distortion that only moves the focal: re-map with SIMPLE_PINHOLE.
+
+    When the focal check agrees on a pinhole focal (``determined``) and the distorted camera's focal
+    lies more than ``focal_check_max_spread`` from it while the pinhole attempts reproject as well
+    (mean error at most ``1 + focal_check_max_spread`` times the distorted model's), the distortion
+    parameter was traded against the focal rather than measured (a real sinus clip, already
+    undistorted: SIMPLE_RADIAL 100 px with k = -0.06 against the pinhole's 121-128 px and the
+    reference's 135; docs/sfm.md, "Focal check"). The clip is then mapped with SIMPLE_PINHOLE from
+    the initial focal of the check's attempt nearest the median (the same mapping again: mapping is
+    seeded; started from the median itself it diverged to 1432 px on that clip), status
+    ``pinhole_focal_check``, its focal refined as usual.
+    """
+    chk = info["focal_check"]
+    tol = p.cfg.focal_check_max_spread
+    if not chk["determined"] or abs(float(model.K[0, 0]) / chk["median"] - 1.0) <= tol:
+        return model, info
+    errs = [t["mean_reprojection_error"] for t in chk["attempts"]
+            if t["focal"] is not None and t["registered"] >= p.need]
+    if not errs or min(errs) > (1.0 + tol) * float(model.mean_reprojection_error):
+        return model, info  # the distortion explains the data better: kept, and the audit flags the focal
+    h, w = p.frames[0].shape[:2]
+    # the check's own attempt nearest the median, mapped again (same factor and seed: the same model)
+    ok = [t for t in chk["attempts"] if t["focal"] is not None and t["registered"] >= p.need]
+    pick = min(ok, key=lambda t: abs(t["focal"] - chk["median"]))
+    c = replace(p.cfg, init_focal_factor=pick["init_focal_factor"], retry_focal_factors=())
+    exp = None if export_dir is None else Path(export_dir).with_name(Path(export_dir).name + ".pinhole")
+    why = (f"{model.camera_model} focal {model.K[0, 0]:.1f} px (distortion {np.round(model.dist, 4).tolist()}) is "
+           f"{model.K[0, 0] / chk['median'] - 1:+.0%} from the focal check's {chk['median']:.1f} px at the same "
+           f"reprojection error: distortion traded against the focal")
+    try:
+        m = reconstruct(p.graph, np.arange(len(p.frames)), w, h, CameraSpec("SIMPLE_PINHOLE"), c, seed, exp, p.frames)
+    except InputError as exc:
+        m, again = None, str(exc)
+    else:
+        again = "" if len(m.frame_ids) >= p.need else f"registered {len(m.frame_ids)} frames (need {p.need})"
+    if again:
+        if exp is not None:
+            shutil.rmtree(exp, ignore_errors=True)
+        return model, {**info, "reasons": [*info["reasons"], f"{why}; SIMPLE_PINHOLE re-mapping not kept: {again}"]}
+    if exp is not None:
+        shutil.rmtree(export_dir, ignore_errors=True)
+        exp.rename(export_dir)
+    log.warning("%s: %s; re-mapped with SIMPLE_PINHOLE: focal %.1f px", p.clip.clip_id, why, m.K[0, 0])
+    first = {"model": model.camera_model, "K": model.K.tolist(), "dist": model.dist.tolist(),
+             "registered_frames": int(len(model.frame_ids))}
+    return m, {**info, "status": "pinhole_focal_check", "focal": float(m.K[0, 0]), "self_calibrated": first,
+               "reasons": [*info["reasons"], why]}
+
+
+def focal_check(p: SeedStage, seed: int) -> dict[str, Any]:
+    """Does the clip determine its focal? Map it again (mapping only, same matches and seed) with a
+    SIMPLE_PINHOLE camera self-calibrated from each of ``cfg.focal_check_factors`` x max(W, H).
+
+    One focal, no distortion to trade it against, independent starts: on a clip that constrains the
+    focal they agree (the simulator's 40-frame 256 px clip: 86.2-86.5 px from 1.2, 0.6 and 0.35, the
+    truth 86.9), on one that does not they scatter (a 35-frame real sinus clip: 152-941 px; docs/sfm.md,
+    "Focal check"). Returns the focals of the attempts that registered ``need`` frames, their median
+    and ``spread`` (max / min - 1), and ``determined``: at least two such attempts within
+    ``focal_check_max_spread``. `endomix audit` compares the clip's final focal with ``median``.
+    """
+    h, w = p.frames[0].shape[:2]
+    cfg = p.cfg
+    t0 = time.perf_counter()
+    tries = []
+    for factor in cfg.focal_check_factors:
+        c = replace(cfg, init_focal_factor=float(factor), retry_focal_factors=())
+        try:
+            m = reconstruct(p.graph, np.arange(len(p.frames)), w, h, CameraSpec("SIMPLE_PINHOLE"), c, seed)
+            tries.append({"init_focal_factor": float(factor), "registered": int(len(m.frame_ids)),
+                          "focal": float(m.K[0, 0]), "mean_reprojection_error": float(m.mean_reprojection_error)})
+        except InputError as exc:
+            tries.append({"init_focal_factor": float(factor), "registered": 0, "focal": None, "reason": str(exc)})
+    f = np.array([t["focal"] for t in tries if t["focal"] is not None and t["registered"] >= p.need])
+    out: dict[str, Any] = {"model": "SIMPLE_PINHOLE", "attempts": tries, "max_spread": cfg.focal_check_max_spread,
+                           "focals": f.tolist(), "median": float(np.median(f)) if len(f) else None,
+                           "spread": float(f.max() / f.min() - 1.0) if len(f) >= 2 and f.min() > 0 else None}
+    out["determined"] = bool(out["spread"] is not None and out["spread"] <= cfg.focal_check_max_spread)
+    log.info("%s: focal check (SIMPLE_PINHOLE from %s x max(W, H)): %s px, %s (%.1f s)", p.clip.clip_id,
+             ", ".join(f"{x:g}" for x in cfg.focal_check_factors), ", ".join(f"{x:.1f}" for x in f) or "none",
+             "determined" if out["determined"] else "NOT determined by the clip", time.perf_counter() - t0)
+    return out
 
 
 def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
@@ -219,7 +308,7 @@ def calibrate_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
                            "points3D": 0}
     try:
         p = seed_stage(clip_path, cfg, cache_dir)
-        model, info = _map(p, seed, None, None)
+        model, info = _map(p, seed, None, None, check_focal=False)
         if len(model.frame_ids) < p.need:
             raise InputError(f"registered {len(model.frame_ids)} of {len(p.frames)} frames (need {p.need})")
         if info["status"] in CALIBRATED:

@@ -153,6 +153,13 @@ class SfmConfig:
     shared_camera: bool = True
     shared_camera_clips: int = 3
     shared_camera_candidates: int = 8
+    # focal check (docs/sfm.md, "Focal check"): a clip mapped with its own camera (not a video's
+    # shared one) is mapped again with SIMPLE_PINHOLE self-calibration from each of these initial
+    # focal factors (x max(W, H)); when their focals spread by more than focal_check_max_spread the
+    # clip does not determine its focal, and `endomix audit` flags it (as it flags a focal more than
+    # focal_check_max_spread from theirs when they agree). () turns it off.
+    focal_check_factors: tuple[float, ...] = (1.2, 0.6, 0.35)
+    focal_check_max_spread: float = 0.1
 
     def validate(self) -> None:
         """Reject values that cannot work, with what to do."""
@@ -197,6 +204,10 @@ class SfmConfig:
                              f"{self.retry_min_registered_ratio}")
         if len(self.retry_focal_factors) > 4 or any(f <= 0 for f in self.retry_focal_factors):
             raise InputError(f"retry_focal_factors must be at most 4 values > 0, got {self.retry_focal_factors}")
+        if len(self.focal_check_factors) > 4 or any(f <= 0 for f in self.focal_check_factors):
+            raise InputError(f"focal_check_factors must be at most 4 values > 0, got {self.focal_check_factors}")
+        if not 0 < self.focal_check_max_spread < 1:
+            raise InputError(f"focal_check_max_spread must be in (0, 1), got {self.focal_check_max_spread}")
         if self.init_focal_factor <= 0:
             raise InputError(f"init_focal_factor must be > 0, got {self.init_focal_factor}")
         if self.refine_patch_px < 5 or self.refine_patch_px % 2 == 0:

@@ -30,7 +30,7 @@ from endomix.labels.sfm.colmap import DIST_PARAMS, CameraSpec
 # the intrinsics statuses whose camera was refined from this clip's own matches and passed the
 # prior's checks (docs/sfm.md, "Intrinsics"); fixed_at_prior and suspect cameras carry no
 # calibration to share
-CALIBRATED = ("self_calibrated", "remapped_pinhole")
+CALIBRATED = ("self_calibrated", "remapped_pinhole", "pinhole_focal_check")
 
 
 @dataclass(frozen=True)
