@@ -77,3 +77,34 @@ def test_focal_check_on_the_real_sinus_clip(shared_data: Path):
     f_ref = SINUS_F * w / 1920
     for wrong in (0.6 * f_ref, 1.5 * f_ref):
         assert focal_check_flag(wrong, chk), (wrong, chk)
+
+
+def test_self_audit_flags_the_focal_check(tmp_path):
+    """`endomix audit DATASET` reads the build's focal check from the clip's quality and flags it."""
+    from test_label_quality import _quality
+
+    from endomix.report.audit import AuditConfig, audit_dataset
+    from endomix.shards.builder import BuildSpec, build_dataset
+    from endomix.shards.format import ClipRecord
+
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(3)]
+    corrs = [rng.uniform(2, 29, (n, 4)).astype(np.float32) for n in (50, 70)]
+    qual = [_quality(len(c), rng) for c in corrs]
+    chk = {"determined": True, "median": 20.0, "focals": [19.5, 20.0, 20.5], "spread": 0.05, "max_spread": 0.1,
+           "attempts": [{}, {}, {}]}
+    rows = {}
+    for name, focal, check in (("ok", 21.0, chk), ("off", 26.0, chk),
+                               ("free", 21.0, {**chk, "determined": False, "spread": 2.0})):
+        intr = {"status": "given", "suspect": False, "reasons": [], "focal_check": check}
+        rec = ClipRecord(clip_id=name, domain="sim", label_type="sfm", frames=frames,
+                         fov_masks=[np.ones((32, 32), bool)] * 3, pairs=np.array([[0, 1], [1, 2]], np.int32),
+                         correspondences=corrs, frame_ids=np.arange(3), K=np.diag([focal, focal, 1.0]),
+                         corr_quality=qual, provenance={"clip": {"n_frames": 3}},
+                         quality={"intrinsics": intr, "frames_total": 3})
+        build_dataset(tmp_path / name, [{"id": name}], lambda u, r, c, rec=rec: [rec], None,
+                      BuildSpec(command="test", config={}, seed=0))
+        rows[name] = audit_dataset(tmp_path / name, None, AuditConfig(residual_p95_limit=5.0)).summary["clips"][0]
+    assert rows["ok"]["flags"] == [] and rows["ok"]["focal_check"]["median"] == 20.0
+    assert rows["off"]["flags"] == [focal_check_flag(26.0, chk)] and "+30%" in rows["off"]["flags"][0]
+    assert rows["free"]["flags"][0].startswith("focal not determined by the clip")
