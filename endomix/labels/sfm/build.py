@@ -260,6 +260,34 @@ def _drop_confounded_distortion(p: SeedStage, model: SparseModel, info: dict[str
                "reasons": [*info["reasons"], why]}
 
 
+def _refine_principal_point(model: SparseModel, p: SeedStage, info: dict[str, Any],
+                            export_dir: str | Path | None) -> tuple[SparseModel, dict[str, Any]]:
+    """``refine_principal_point``: bundle-adjust once more with the principal point free; kept when
+    the camera still passes the prior's checks (``max_principal_offset`` included)."""
+    from endomix.labels.sfm.colmap import bundle_adjust
+
+    cfg = p.cfg
+    exp = None if export_dir is None else Path(export_dir).with_name(Path(export_dir).name + ".pp")
+    if exp is not None:
+        shutil.rmtree(exp, ignore_errors=True)
+        shutil.copytree(export_dir, exp, symlinks=True)
+    m = bundle_adjust(model, model.track_xy, False, cfg.refine_ba_max_error_px, export_dir=exp, frames=p.frames,
+                      refine_principal_point=True)
+    limits = IntrinsicsLimits(cfg.max_aspect_dev, cfg.max_principal_offset, cfg.max_distortion, cfg.max_pincushion)
+    bad = check_intrinsics(m.K, m.camera_model, m.dist, m.width, m.height, p.prior, limits)
+    rec = {"K_before": model.K.tolist(), "K_after": m.K.tolist(), "kept": not bad, "reasons": bad}
+    if bad:
+        if exp is not None:
+            shutil.rmtree(exp, ignore_errors=True)
+        return model, {**info, "principal_point": rec}
+    if exp is not None:
+        shutil.rmtree(export_dir, ignore_errors=True)
+        exp.rename(export_dir)
+    log.info("%s: principal point refined: (%.1f, %.1f) -> (%.1f, %.1f), focal %.1f -> %.1f px", p.clip.clip_id,
+             model.K[0, 2], model.K[1, 2], m.K[0, 2], m.K[1, 2], model.K[0, 0], m.K[0, 0])
+    return m, {**info, "focal": float(m.K[0, 0]), "principal_point": rec}
+
+
 def focal_check(p: SeedStage, seed: int) -> dict[str, Any]:
     """Does the clip determine its focal? Map it again (mapping only, same matches and seed) with a
     SIMPLE_PINHOLE camera self-calibrated from each of ``cfg.focal_check_factors`` x max(W, H).
@@ -371,6 +399,8 @@ def reconstruct_clip(clip_path: str | Path, cfg: SfmConfig, seed: int = 0,
         from endomix.labels.sfm.complete import complete_model
 
         model, completion = complete_model(model, frames, eroded, cfg, fixed, export_dir)
+    if cfg.refine_principal_point and not fixed:
+        model, intrinsics = _refine_principal_point(model, p, intrinsics, export_dir)
     t3 = time.perf_counter()
     labels = label_model(model, eroded, cfg, seed, rng)
     t4 = time.perf_counter()

@@ -552,7 +552,8 @@ def _adjust(rec, opts) -> None:
 
 def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bool,
                   max_reproj_error: float, keep: np.ndarray | None = None, iterations: int = 50,
-                  export_dir: str | Path | None = None, frames: list[np.ndarray] | None = None) -> SparseModel:
+                  export_dir: str | Path | None = None, frames: list[np.ndarray] | None = None,
+                  refine_principal_point: bool = False) -> SparseModel:
     """Bundle adjustment of ``model`` with its observations replaced by ``track_xy`` (our convention,
     aligned with ``model.track_xy``; only those where ``keep``): poses, points and (unless
     ``fixed_intrinsics``) the focal length and distortion are refined, single-threaded (deterministic).
@@ -570,7 +571,7 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     opts.print_summary = False
     opts.refine_focal_length = not fixed_intrinsics
     opts.refine_extra_params = not fixed_intrinsics
-    opts.refine_principal_point = False
+    opts.refine_principal_point = bool(refine_principal_point) and not fixed_intrinsics
     opts.ceres.solver_options.num_threads = 1
     opts.ceres.solver_options.max_num_iterations = int(iterations)  # COLMAP's global BA: 50
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY

@@ -160,6 +160,11 @@ class SfmConfig:
     # focal_check_max_spread from theirs when they agree). () turns it off.
     focal_check_factors: tuple[float, ...] = (1.2, 0.6, 0.35)
     focal_check_max_spread: float = 0.1
+    # a last bundle adjustment of a self-calibrated camera with its principal point free (after track
+    # completion; kept only if it passes max_principal_offset). Off by default: measured on two clips
+    # only (docs/sfm.md, "Focal check": the sinus sample's reference principal point is 87/68 px
+    # off-centre, and holding it at the centre costs its focal 9.5%)
+    refine_principal_point: bool = False
 
     def validate(self) -> None:
         """Reject values that cannot work, with what to do."""
