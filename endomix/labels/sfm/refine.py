@@ -122,9 +122,10 @@ def _prepare(img: np.ndarray, s: RefineSettings) -> np.ndarray:
 
 def align_patch(template: np.ndarray, image: np.ndarray, A: np.ndarray, x0: np.ndarray,
                 s: RefineSettings) -> tuple[np.ndarray, float] | None:
-    """OpenCV's affine ECC for one patch, the reference of the batched aligner (``align.py``). Where the template's centre lands in ``image`` after an affine ECC alignment started at the
-    linear map ``A`` centred on ``x0`` (pixels, integer centres), and the final correlation; None when
-    ECC fails or the window leaves the image."""
+    """OpenCV's affine ECC for one patch, the reference of the batched aligner (``align.py``): where
+    the template's centre lands in ``image`` after an affine ECC alignment started at the linear map
+    ``A`` centred on ``x0`` (pixels, integer centres), and the final correlation; None when ECC fails
+    or the window leaves the image."""
     S = template.shape[0]
     c = (S - 1) / 2.0
     # crop a window that holds the warped template with a margin for the search

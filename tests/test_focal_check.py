@@ -1,0 +1,110 @@
+"""The focal check (docs/sfm.md, "Focal check"): independent SIMPLE_PINHOLE self-calibrations of a
+clip, and the self-audit's flag for a focal they do not support."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from endomix.labels.sfm.config import SfmConfig
+from endomix.report.audit import focal_check_flag
+
+SINUS = "sinus-liu/bag_1/_start_004259_end_004629_stride_25_segment_13"
+SINUS_F = 677.171  # the authors' reference focal at 1920 px
+
+
+def _stage(frames, mask, cfg):
+    from endomix.labels.sfm.build import SeedStage
+    from endomix.labels.sfm.intrinsics import focal_prior
+    from endomix.labels.sfm.matchers import make_matcher, match_clip
+    from endomix.labels.sfm.pairs import sfm_pairs
+
+    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap)
+    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
+                       cfg.mask_erode_px)
+    return SeedStage(SimpleNamespace(clip_id="test"), cfg, cfg.matcher, "", "cpu", frames, mask,
+                     focal_prior(mask, cfg.fov_deg), pairs, None, graph, None, {})
+
+
+def test_focal_check_flag_says_why():
+    ok = {"determined": True, "median": 100.0, "focals": [99.0, 100.0, 101.0], "spread": 0.02,
+          "max_spread": 0.1, "attempts": [{}, {}, {}]}
+    assert focal_check_flag(105.0, ok) is None and focal_check_flag(91.0, ok) is None
+    assert "+15%" in focal_check_flag(115.0, ok) and "-20%" in focal_check_flag(80.0, ok)
+    bad = {**ok, "determined": False, "focals": [164.0, 580.5, 666.0], "spread": 3.06}
+    assert focal_check_flag(100.0, bad).startswith("focal not determined by the clip")
+    none = {**ok, "determined": False, "focals": [], "spread": None}
+    assert "none mapped" in focal_check_flag(100.0, none)
+    with pytest.raises(Exception, match="focal_check_max_spread"):
+        SfmConfig(focal_check_max_spread=0.0).validate()
+
+
+def test_focal_check_on_a_simulated_clip_flags_a_wrong_focal(sim24):
+    from endomix.labels.sfm.build import focal_check
+
+    sim, frames, mask = sim24
+    f_true = float(np.loadtxt(sim / "K.txt")[0, 0])
+    p = _stage(frames, mask, SfmConfig(matcher="sift", max_gap=20, focal_check_factors=(1.2, 0.6, 0.35)))
+    chk = focal_check(p, 0)
+    # independent starts agree on this clip, near the truth
+    assert chk["determined"] and len(chk["focals"]) >= 2, chk
+    assert abs(chk["median"] / f_true - 1) < 0.05, chk
+    assert focal_check_flag(f_true, chk) is None
+    # a focal forced 25% long or short (e.g. --camera with a wrong K) is flagged
+    assert focal_check_flag(1.25 * f_true, chk) and focal_check_flag(0.75 * f_true, chk)
+
+
+def test_focal_check_on_the_real_sinus_clip(shared_data: Path):
+    """35 real frames at 240 px with the dataset's mask: a wrong focal is flagged (the clip either does
+    not determine its focal, which is flagged too, or determines one far from the wrong one)."""
+    from endomix.labels.sfm.build import focal_check
+
+    d = shared_data / SINUS
+    if not d.is_dir():
+        pytest.skip("sinus sample not present")
+    w, h = 240, 135
+    frames = [cv2.resize(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB), (w, h), interpolation=cv2.INTER_AREA)
+              for p in sorted(d.glob("0*.jpg"))]
+    mask = cv2.resize(cv2.imread(str(d / "undistorted_mask.bmp"), cv2.IMREAD_GRAYSCALE), (w, h),
+                      interpolation=cv2.INTER_NEAREST) > 127
+    cfg = replace(SfmConfig(matcher="sift", max_gap=20), focal_check_factors=(1.2, 0.6, 0.35))
+    chk = focal_check(_stage(frames, mask, cfg), 0)
+    f_ref = SINUS_F * w / 1920
+    for wrong in (0.6 * f_ref, 1.5 * f_ref):
+        assert focal_check_flag(wrong, chk), (wrong, chk)
+
+
+def test_self_audit_flags_the_focal_check(tmp_path):
+    """`endomix audit DATASET` reads the build's focal check from the clip's quality and flags it."""
+    from test_label_quality import _quality
+
+    from endomix.report.audit import AuditConfig, audit_dataset
+    from endomix.shards.builder import BuildSpec, build_dataset
+    from endomix.shards.format import ClipRecord
+
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(3)]
+    corrs = [rng.uniform(2, 29, (n, 4)).astype(np.float32) for n in (50, 70)]
+    qual = [_quality(len(c), rng) for c in corrs]
+    chk = {"determined": True, "median": 20.0, "focals": [19.5, 20.0, 20.5], "spread": 0.05, "max_spread": 0.1,
+           "attempts": [{}, {}, {}]}
+    rows = {}
+    for name, focal, check in (("ok", 21.0, chk), ("off", 26.0, chk),
+                               ("free", 21.0, {**chk, "determined": False, "spread": 2.0})):
+        intr = {"status": "given", "suspect": False, "reasons": [], "focal_check": check}
+        rec = ClipRecord(clip_id=name, domain="sim", label_type="sfm", frames=frames,
+                         fov_masks=[np.ones((32, 32), bool)] * 3, pairs=np.array([[0, 1], [1, 2]], np.int32),
+                         correspondences=corrs, frame_ids=np.arange(3), K=np.diag([focal, focal, 1.0]),
+                         corr_quality=qual, provenance={"clip": {"n_frames": 3}},
+                         quality={"intrinsics": intr, "frames_total": 3})
+        build_dataset(tmp_path / name, [{"id": name}], lambda u, r, c, rec=rec: [rec], None,
+                      BuildSpec(command="test", config={}, seed=0))
+        rows[name] = audit_dataset(tmp_path / name, None, AuditConfig(residual_p95_limit=5.0)).summary["clips"][0]
+    assert rows["ok"]["flags"] == [] and rows["ok"]["focal_check"]["median"] == 20.0
+    assert rows["off"]["flags"] == [focal_check_flag(26.0, chk)] and "+30%" in rows["off"]["flags"][0]
+    assert rows["free"]["flags"][0].startswith("focal not determined by the clip")
