@@ -19,9 +19,9 @@ SINUS_F = 677.171  # the authors' reference focal at 1920 px
 
 
 def _stage(frames, mask, cfg):
+    from endomix.features.matchers import make_matcher, match_clip
     from endomix.labels.sfm.build import SeedStage
     from endomix.labels.sfm.intrinsics import focal_prior
-    from endomix.labels.sfm.matchers import make_matcher, match_clip
     from endomix.labels.sfm.pairs import sfm_pairs
 
     pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap)
