@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -121,12 +122,15 @@ def resolve(matcher: str, weights: str | os.PathLike | None = None) -> Resolved:
                                  f"them, or set ${WEIGHTS_ENV})")
 
 
-def describe(matcher: str, weights: str | os.PathLike | None = None) -> dict[str, str | bool]:
-    """One row for `endomix doctor`: matcher, ok, where (the folder found, or where it looked), advice."""
+def describe(matcher: str, weights: str | os.PathLike | None = None,
+             check: Callable[[Resolved], str | None] | None = None) -> dict[str, str | bool]:
+    """One row for `endomix doctor`: matcher, ok, where (the folder found, or where it looked), advice.
+    ``check`` says why found files are not usable, or None (``endomix.features.usable.unusable``
+    loads them into their models; it lives there because the models import this module)."""
     r = find(matcher, weights)
     if r is not None:
         where = f"{r.source}: {next(iter(r.files.values())).parent}"
-        why = unusable(r)
+        why = check(r) if check is not None else None
         if why is not None:
             return {"matcher": matcher, "ok": False, "where": f"unusable ({r.source}): {why}",
                     "advice": f"replace the file(s): {HOW_TO_GET[matcher]}, or --weights PATH / ${WEIGHTS_ENV}"}
@@ -188,26 +192,3 @@ def kind_of(obj: Any) -> str:
         return "an empty dict" if not obj else f"a dict of {len(obj)} entries"
     name = type(obj).__name__
     return f"{'an' if name[:1].lower() in 'aeiou' else 'a'} {name}"
-
-
-def unusable(r: Resolved) -> str | None:
-    """Why ``r``'s files are not usable weights of their matcher, or None when they are: each file is read
-    with ``weights_only=True`` (pickled code is refused, never run) and loaded into the matcher's model,
-    as a build would."""
-    from endomix.errors import EndomixError
-
-    try:
-        for f in r.files.values():
-            load_torch_file(f)
-        if r.matcher == "loftr":
-            from endomix.features.loftr import load_loftr
-
-            load_loftr(str(r.files["model"]), download=False)
-        else:
-            from endomix.features.lightglue import load_extractor, load_lightglue
-
-            load_extractor(r.matcher.split("-")[0], r.files["extractor"])
-            load_lightglue(r.files["lightglue"])
-    except EndomixError as exc:
-        return str(exc)
-    return None

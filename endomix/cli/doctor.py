@@ -23,13 +23,14 @@ def _version(name: str) -> str | None:
 def matcher_checks(weights: str | None, cuda: bool) -> list[dict[str, Any]]:
     """One row per seed matcher's weights (endomix.weights), then whether the default matcher can run."""
     from endomix.features.matchers import choose_matcher
+    from endomix.features.usable import unusable
     from endomix.labels.sfm.config import SfmConfig
     from endomix.weights import WEIGHT_FILES, describe
 
     rows: list[dict[str, Any]] = [{"check": "sift", "ok": True, "value": "built in (OpenCV)", "advice": ""}]
     found = {"sift": True}
     for name in WEIGHT_FILES:
-        d = describe(name, weights)
+        d = describe(name, weights, check=unusable)
         found[name] = bool(d["ok"])
         advice = str(d["advice"]) + ("; --matcher sift works offline" if not d["ok"] else "")
         rows.append({"check": f"{name} weights", "ok": d["ok"], "value": d["where"], "advice": advice if not d["ok"]
