@@ -6,6 +6,7 @@ however it exits (kill -9 included), so a stale lock file never blocks a later r
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 from collections.abc import Iterator
@@ -20,10 +21,12 @@ last_output: Path | None = None
 
 
 @contextmanager
-def output_lock(folder: str | Path, name: str = LOCK_NAME) -> Iterator[None]:
+def output_lock(folder: str | Path, name: str = LOCK_NAME, remove: bool = False) -> Iterator[None]:
     """Hold an exclusive lock on ``folder`` (created if needed); refuse at once if another process holds it.
 
-    ``name`` is the lock file inside ``folder`` (simulate locks ``.OUT.lock`` beside the folder it swaps).
+    ``name`` is the lock file inside ``folder`` (simulate locks ``.OUT.lock`` beside the folder it swaps,
+    with ``remove``: the file is deleted, still locked, when the holder is done, so nothing is left
+    beside the output).
     The folder is remembered (:data:`last_output`) so a write error can name it.
     """
     global last_output
@@ -36,6 +39,7 @@ def output_lock(folder: str | Path, name: str = LOCK_NAME) -> Iterator[None]:
         raise InputError(f"cannot write to {folder}: permission denied; choose another --out") from None
     except OSError as exc:
         raise InputError(f"cannot write to {folder}: {exc.strerror}; choose another --out") from None
+    held = False
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -45,6 +49,10 @@ def output_lock(folder: str | Path, name: str = LOCK_NAME) -> Iterator[None]:
                              "it to finish or use another --out") from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        held = True
         yield
     finally:
+        if remove and held:
+            with contextlib.suppress(OSError):
+                os.unlink(folder / name)
         os.close(fd)  # closing the descriptor releases the lock

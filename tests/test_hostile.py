@@ -51,16 +51,26 @@ def bomb_png(path: Path, side: int = 20000) -> Path:
     return path
 
 
-# Sets the child's file-size limit (with SIGXFSZ ignored, so a write past it fails with EFBIG instead of
-# killing the process), changes to the working folder, then becomes ``python -m endomix ARGS``.
+# Sets the file-size limit (with SIGXFSZ ignored, so a write past it fails with EFBIG instead of
+# killing the process), changes to the working folder, then runs ``python -m endomix ARGS`` in a
+# grandchild forked from this small process and writes its peak RSS (KB) and CPU seconds to argv[3].
+# Linux carries a process's peak RSS across exec from the memory it had before: a child spawned by a
+# large pytest process would report pytest's size, a grandchild forked here reports its own.
 _CHILD = """
 import os, resource, signal, sys
-fsize, cwd = int(sys.argv[1]), sys.argv[2]
+fsize, cwd, report = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 if fsize >= 0:
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
 os.chdir(cwd)
-os.execv(sys.executable, [sys.executable, "-m", "endomix", *sys.argv[3:]])
+pid = os.fork()
+if pid == 0:
+    os.execv(sys.executable, [sys.executable, "-m", "endomix", *sys.argv[4:]])
+_, status, ru = os.wait4(pid, 0)
+with open(report, "w") as f:
+    f.write(f"{ru.ru_maxrss} {ru.ru_utime + ru.ru_stime}")
+code = os.waitstatus_to_exitcode(status)
+os._exit(code if code >= 0 else 128 - code)
 """
 
 
@@ -72,7 +82,9 @@ def run_measured(args: list[str], cwd: Path, fsize: int = -1, timeout: float = 1
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     out_path = cwd.parent / f".out-{cwd.name}-{time.monotonic_ns()}"
     with open(out_path, "wb") as fo:
-        pid = os.posix_spawn(sys.executable, [sys.executable, "-c", _CHILD, str(fsize), str(cwd), *args], env,
+        report = cwd.parent / f".rusage-{cwd.name}-{time.monotonic_ns()}"
+        pid = os.posix_spawn(sys.executable, [sys.executable, "-c", _CHILD, str(fsize), str(cwd), str(report),
+                                              *args], env,
                              file_actions=[(os.POSIX_SPAWN_DUP2, fo.fileno(), 1),
                                            (os.POSIX_SPAWN_DUP2, fo.fileno(), 2)])
     t0 = time.monotonic()
@@ -88,7 +100,9 @@ def run_measured(args: list[str], cwd: Path, fsize: int = -1, timeout: float = 1
         time.sleep(0.02)
     out = out_path.read_text(errors="replace")
     out_path.unlink()
-    return os.waitstatus_to_exitcode(status), out, ru.ru_maxrss / 1024, ru.ru_utime + ru.ru_stime
+    maxrss_kb, cpu = (float(x) for x in report.read_text().split())
+    report.unlink()
+    return os.waitstatus_to_exitcode(status), out, maxrss_kb / 1024, cpu
 
 
 def error_lines(output: str) -> list[str]:

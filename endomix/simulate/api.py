@@ -193,7 +193,7 @@ def simulate(
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     # The lock sits beside out_dir (out_dir itself is swapped by a rename): a second simulate into the
     # same --out is refused instead of silently replacing the first one's clip.
-    with output_lock(out_dir.parent, name=_hidden(out_dir.name, ".lock")):
+    with output_lock(out_dir.parent, name=_hidden(out_dir.name, ".lock"), remove=True):
         return _simulate_locked(out_dir, cfg, overwrite, threads)
 
 
