@@ -22,7 +22,6 @@ distributed run generates the same global batches and keeps its own slice of eac
 
 from __future__ import annotations
 
-import json
 import logging
 import zlib
 from collections.abc import Iterator, Sequence
@@ -37,6 +36,7 @@ from torch.utils.data import Dataset, Sampler
 from endomix.errors import InputError
 from endomix.geometry import scale_points
 from endomix.shards import ShardDataset
+from endomix.shards.clips import read_clip_meta
 from endomix.shards.reader import open_shard
 
 log = logging.getLogger(__name__)
@@ -325,14 +325,9 @@ def clip_sources(shards: ShardDataset) -> list[str]:
             f = by_shard.get(ref.shard)
             if f is None:
                 f = by_shard[ref.shard] = open_shard(shards.shard_paths[ref.shard])
-            attrs = f["clips"][ref.name].attrs
-            src = str(attrs.get("source", "") or "")
-            if not src:
-                try:
-                    prov = json.loads(attrs.get("provenance", "{}"))
-                except (TypeError, json.JSONDecodeError):
-                    prov = {}
-                src = str(prov.get("source") or prov.get("video") or prov.get("sequence") or "")
+            meta = read_clip_meta(f, ref.name)
+            prov = meta.provenance
+            src = meta.source or str(prov.get("source") or prov.get("video") or prov.get("sequence") or "")
             out.append(src or f"{shards.shard_paths[ref.shard]}:{ref.name}")
     finally:
         for f in by_shard.values():

@@ -21,7 +21,6 @@ Without ground truth, :func:`write_overlays` draws labels of sampled pairs for a
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +33,9 @@ from endomix.errors import InputError
 from endomix.geometry import relative_pose, rotation_angle_deg, scale_intrinsics, scale_points
 from endomix.imagefiles import imwrite
 from endomix.labels.depth import reproject, sample_depth_checked, target_checks
-from endomix.shards.reader import decode_frame, load_manifest, open_shard
+from endomix.shards.clips import clip_ids, read_clip_meta, read_corr, read_corr_quality, read_fov_masks
+from endomix.shards.clips import read_frame as read_shard_frame
+from endomix.shards.reader import load_manifest, open_shard
 
 log = logging.getLogger(__name__)
 
@@ -143,8 +144,7 @@ class ClipData:
 
     def read_frame(self, i: int) -> np.ndarray:
         with open_shard(self.shard) as f:
-            data = f["clips"][self.clip_id]["frames"][i]
-        return np.asarray(data) if self.encoding == "raw" else decode_frame(data)
+            return read_shard_frame(f, self.clip_id, i)
 
 
 def iter_clips(dataset: str | Path):
@@ -153,28 +153,26 @@ def iter_clips(dataset: str | Path):
     for s in man["shards"]:
         path = Path(dataset) / s["file"]
         with open_shard(path) as f:
-            for name in f["clips"]:
-                g = f["clips"][name]
+            for name in clip_ids(f):
+                m = read_clip_meta(f, name)
                 yield ClipData(
                     clip_id=name,
-                    label_type=str(g.attrs["label_type"]),
-                    domain=str(g.attrs["domain"]),
-                    width=int(g.attrs["width"]),
-                    height=int(g.attrs["height"]),
-                    frame_ids=g["frame_ids"][()],
-                    pairs=g["pairs"][()],
-                    offsets=g["corr_offsets"][()],
-                    corr=g["corr"][()],
-                    fov_masks=g["fov_masks"][()].astype(bool),
-                    K=g["K"][()] if "K" in g else None,
-                    cam_from_world=g["cam_from_world"][()] if "cam_from_world" in g else None,
-                    provenance=json.loads(g.attrs.get("provenance", "{}")),
-                    quality=json.loads(g.attrs.get("quality", "{}")),
-                    corr_quality=(
-                        {k: g["corr_quality"][k][()] for k in g["corr_quality"]} if "corr_quality" in g else None
-                    ),
+                    label_type=m.label_type,
+                    domain=m.domain,
+                    width=m.width,
+                    height=m.height,
+                    frame_ids=m.frame_ids,
+                    pairs=m.pairs,
+                    offsets=m.corr_offsets,
+                    corr=read_corr(f, name),
+                    fov_masks=read_fov_masks(f, name),
+                    K=m.K,
+                    cam_from_world=m.cam_from_world,
+                    provenance=m.provenance,
+                    quality=m.quality,
+                    corr_quality=read_corr_quality(f, name),
                     shard=path,
-                    encoding=str(g.attrs["frame_encoding"]),
+                    encoding=m.frame_encoding,
                 )
 
 

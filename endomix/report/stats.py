@@ -1,8 +1,8 @@
 """Dataset statistics per domain: the paper's Table I (Seqs, Frames, Pairs) and label figures.
 
-:func:`dataset_stats` reads only the small arrays of each clip group (``pairs``, ``corr_offsets``,
-``frame_ids``, the length of ``frames``) and attributes: no frame is decoded, so it is fast on any
-size of dataset. Domains with the same name in several datasets are merged.
+:func:`dataset_stats` reads only each clip's :class:`~endomix.shards.clips.ClipMeta` (attributes and
+small arrays: pairs, correspondence offsets, frame ids, the number of frames) and its per-label quality:
+no frame is decoded, so it is fast on any size of dataset. Domains with the same name in several datasets are merged.
 
 Per domain: clips (the paper's "Seqs"), frames, pairs, correspondences per pair (mean, median,
 min, max), the frame gap of each pair ``|frame_ids[t] - frame_ids[s]|`` (source frame numbers; for
@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.shards.clips import clip_ids, read_clip_meta, read_corr_quality
 from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET, QUALITY_FIELDS
 from endomix.shards.reader import check_checksums, open_shard
 
@@ -36,26 +37,25 @@ def _collect(datasets: list[str | Path]) -> dict[str, dict[str, Any]]:
             path = Path(d) / s["file"]
             frames_by_dom: dict[str, int] = {}
             with open_shard(path) as f:
-                for name in f["clips"]:
-                    g = f["clips"][name]
-                    dom, lt = str(g.attrs["domain"]), str(g.attrs["label_type"])
+                for name in clip_ids(f):
+                    meta = read_clip_meta(f, name)
+                    dom, lt = meta.domain, meta.label_type
                     e = doms.setdefault(dom, {"datasets": [], "label_types": set(), "clips": 0, "frames": 0,
                                               "corr": [], "gaps": [], "bytes": 0.0, "quality": []})
                     if str(d) not in e["datasets"]:
                         e["datasets"].append(str(d))
                     e["label_types"].add(lt)
-                    n = int(g["frames"].shape[0])
+                    n = meta.n_frames
                     e["clips"] += 1
                     e["frames"] += n
                     frames_by_dom[dom] = frames_by_dom.get(dom, 0) + n
-                    offs = g["corr_offsets"][()]
-                    e["corr"].append(np.diff(offs).astype(np.int64))
-                    if "corr_quality" in g:
-                        e["quality"].append({k: g["corr_quality"][k][()] for k in QUALITY_FIELDS})
+                    e["corr"].append(meta.corr_per_pair)
+                    q = read_corr_quality(f, name)
+                    if q is not None:
+                        e["quality"].append({k: q[k] for k in QUALITY_FIELDS})
                     if lt != "synthetic":
-                        pairs = g["pairs"][()]
-                        fid = g["frame_ids"][()]
-                        nums = json.loads(g.attrs.get("provenance", "{}")).get("source_frame_numbers")
+                        pairs, fid = meta.pairs, meta.frame_ids
+                        nums = meta.provenance.get("source_frame_numbers")
                         if nums and len(nums) == len(fid):
                             fid = np.asarray(nums, np.int64)  # file-name numbers: gaps in the names count
                         if len(pairs):

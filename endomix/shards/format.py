@@ -30,6 +30,7 @@ QUALITY_FIELDS: dict[str, type] = {"track_length": np.int32, "tri_angle_deg": np
                                    "residual_s_px": np.float32, "residual_t_px": np.float32}
 OBSERVED_SOURCE, OBSERVED_TARGET = 1, 2
 FRAME_ENCODINGS = ("png", "jpeg", "raw")
+CLIPS_GROUP = "clips"  # the root group holding one group per clip (docs/format.md)
 
 
 @dataclass

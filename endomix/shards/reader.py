@@ -22,6 +22,7 @@ import numpy as np
 from endomix.errors import InputError
 from endomix.imagefiles import imdecode
 from endomix.shards.format import (
+    CLIPS_GROUP,
     MANIFEST_NAME,
     MANIFEST_SCHEMA,
     READABLE_VERSIONS,
@@ -215,8 +216,8 @@ class ShardDataset:
         pair_clip, pair_idx, pair_n = [], [], []
         for si, p in enumerate(self.shard_paths):
             with open_shard(p) as f:
-                for name in f["clips"]:
-                    g = f["clips"][name]
+                for name in f[CLIPS_GROUP]:
+                    g = f[CLIPS_GROUP][name]
                     dom, lt = str(g.attrs["domain"]), str(g.attrs["label_type"])
                     if domains is not None and dom not in domains:
                         continue
@@ -268,7 +269,7 @@ class ShardDataset:
         oc = self._open_clips.get(ci)
         if oc is None:
             ref = self.clips[ci]
-            oc = _OpenClip(self._file(ref.shard)["clips"][ref.name])
+            oc = _OpenClip(self._file(ref.shard)[CLIPS_GROUP][ref.name])
             self._open_clips[ci] = oc
         return oc
 

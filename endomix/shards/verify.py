@@ -9,7 +9,7 @@ import numpy as np
 
 from endomix.errors import EndomixError
 from endomix.shards.builder import sha256_file
-from endomix.shards.format import LABEL_TYPES, OBSERVED_SOURCE, OBSERVED_TARGET, QUALITY_FIELDS
+from endomix.shards.format import CLIPS_GROUP, LABEL_TYPES, OBSERVED_SOURCE, OBSERVED_TARGET, QUALITY_FIELDS
 from endomix.shards.reader import decode_frame, load_manifest, open_shard
 
 _REQUIRED = {"frames", "fov_masks", "pairs", "corr_offsets", "corr", "frame_ids"}
@@ -49,10 +49,10 @@ def verify_dataset(dataset: str | Path, deep: bool = True, decode: bool = False)
             counts = json.loads(f.attrs["counts"])
             for k in totals:
                 totals[k] += counts[k]
-            for name in f["clips"]:
-                problems += _check_clip(f["clips"][name], f"{s['file']}:{name}", deep)
+            for name in f[CLIPS_GROUP]:
+                problems += _check_clip(f[CLIPS_GROUP][name], f"{s['file']}:{name}", deep)
                 if decode and not problems:
-                    problems += _decode_clip(f["clips"][name], f"{s['file']}:{name}")
+                    problems += _decode_clip(f[CLIPS_GROUP][name], f"{s['file']}:{name}")
     for k, v in totals.items():
         if man.get("totals", {}).get(k) != v:
             problems.append(f"manifest total {k}={man.get('totals', {}).get(k)} but shards hold {v}")

@@ -25,7 +25,8 @@ import numpy as np
 from endomix.config import json_default
 from endomix.errors import DiskFullError, InputError
 from endomix.imagefiles import printable
-from endomix.shards.format import FRAME_ENCODINGS, QUALITY_FIELDS, SCHEMA, SCHEMA_VERSION, ClipRecord
+from endomix.shards.clips import write_clip_meta
+from endomix.shards.format import CLIPS_GROUP, FRAME_ENCODINGS, QUALITY_FIELDS, SCHEMA, SCHEMA_VERSION, ClipRecord
 
 _DS_KW: dict[str, Any] = {"track_times": False}
 _MB = 1 << 20
@@ -151,7 +152,7 @@ class ShardWriter:
         fapl.set_fapl_core(1 << 20, False)  # in memory only; _finish writes the image
         fid = h5py.h5f.create(os.fsencode(self.tmp), h5py.h5f.ACC_TRUNC, fcpl=fcpl, fapl=fapl)
         self._file = h5py.File(fid)
-        self._clips = _group(self._file, "clips")
+        self._clips = _group(self._file, CLIPS_GROUP)
         return self
 
     def add_clip(self, rec: ClipRecord) -> None:
@@ -222,21 +223,13 @@ class ShardWriter:
             d = np.asarray(rec.distortion, dtype=np.float64)
             d = np.broadcast_to(d, (n, d.shape[-1])) if d.ndim == 1 else d
             g.create_dataset("distortion", data=np.ascontiguousarray(d), **_DS_KW)
-        if rec.camera_model:
+        if rec.camera_model:  # here, not with the other attributes: the bytes of existing shards stay the same
             g.attrs["camera_model"] = rec.camera_model
         if rec.cam_from_world is not None:
             g.create_dataset("cam_from_world", data=np.asarray(rec.cam_from_world, dtype=np.float64), **_DS_KW)
         if rec.homographies is not None:
             g.create_dataset("homographies", data=np.asarray(rec.homographies, dtype=np.float64), **_DS_KW)
-        g.attrs["domain"] = rec.domain
-        g.attrs["label_type"] = rec.label_type
-        # HDF5 strings are UTF-8: a source path with undecodable bytes is stored with them as \xNN.
-        g.attrs["source"] = printable(rec.source) if rec.source else ""
-        g.attrs["frame_encoding"] = self.encoding
-        g.attrs["height"] = h
-        g.attrs["width"] = w
-        g.attrs["provenance"] = _attr_json(rec.provenance)
-        g.attrs["quality"] = _attr_json(rec.quality)
+        write_clip_meta(g, rec, self.encoding, h, w)
         self.counts["clips"] += 1
         self.counts["frames"] += n
         self.counts["pairs"] += len(pairs)

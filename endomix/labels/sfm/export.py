@@ -60,13 +60,12 @@ class SfmClip:
     def load_images(self) -> tuple[list[np.ndarray], np.ndarray]:
         """The stored (registered) frames, RGB uint8, and the clip's FOV mask (bool)."""
         if self._frames is None:
-            from endomix.shards.reader import decode_frame, open_shard
+            from endomix.shards.clips import read_fov_masks, read_frames
+            from endomix.shards.reader import open_shard
 
             with open_shard(self.shard) as f:
-                g = f["clips"][self.clip_id]
-                raw = g["frames"]
-                frames = [np.asarray(raw[i]) if raw.ndim == 4 else decode_frame(raw[i]) for i in range(len(raw))]
-                self._mask = np.asarray(g["fov_masks"][0]) > 0
+                frames = read_frames(f, self.clip_id)
+                self._mask = read_fov_masks(f, self.clip_id, 0)
             self._frames = frames
         return self._frames, self._mask  # type: ignore[return-value]
 
@@ -95,28 +94,25 @@ class SfmClip:
 
 def sfm_clips(dataset: str | Path) -> list[SfmClip]:
     """Every SfM-labelled clip of a dataset (checksums checked first), in manifest order."""
-    from endomix.shards.reader import check_checksums, open_shard
+    from endomix.shards.clips import iter_clip_meta
+    from endomix.shards.reader import check_checksums
 
     root = Path(dataset)
     man = check_checksums(root)
     out: list[SfmClip] = []
     others = 0
     for s in man["shards"]:
-        with open_shard(root / s["file"]) as f:
-            for cid in f["clips"]:
-                g = f["clips"][cid]
-                if g.attrs.get("label_type") != "sfm" or "cam_from_world" not in g:
-                    others += 1
-                    continue
-                n_dist = g["distortion"].shape[1] if "distortion" in g else 0
-                out.append(SfmClip(
-                    clip_id=str(cid), shard=root / s["file"], frame_ids=np.asarray(g["frame_ids"], np.int64),
-                    K=np.asarray(g["K"][0], np.float64), camera_model=str(g.attrs.get("camera_model", "PINHOLE")),
-                    dist=np.asarray(g["distortion"][0], np.float64) if n_dist else np.zeros(0),
-                    cam_from_world=np.asarray(g["cam_from_world"], np.float64),
-                    width=int(g.attrs["width"]), height=int(g.attrs["height"]),
-                    provenance=json.loads(g.attrs.get("provenance", "{}")),
-                    quality=json.loads(g.attrs.get("quality", "{}"))))
+        for m in iter_clip_meta(root / s["file"]):
+            if m.label_type != "sfm" or m.cam_from_world is None:
+                others += 1
+                continue
+            n_dist = m.distortion.shape[1] if m.distortion is not None else 0
+            out.append(SfmClip(
+                clip_id=m.clip_id, shard=root / s["file"], frame_ids=np.asarray(m.frame_ids, np.int64),
+                K=np.asarray(m.K[0], np.float64), camera_model=m.camera_model or "PINHOLE",
+                dist=np.asarray(m.distortion[0], np.float64) if n_dist else np.zeros(0),
+                cam_from_world=np.asarray(m.cam_from_world, np.float64), width=m.width, height=m.height,
+                provenance=m.provenance, quality=m.quality))
     if not out:
         raise InputError(f"{dataset} holds no SfM clips ({others} other clip(s)); export reads datasets built "
                          "by `endomix build-sfm`")
