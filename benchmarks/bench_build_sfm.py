@@ -71,7 +71,7 @@ def quality(dataset: Path, sim: Path) -> dict:
 
 
 def summary(audit: dict) -> dict:
-    """The issue's figures from an audit report (keys as ``report/audit.py`` writes them)."""
+    """The issue's figures from an audit report (keys as ``report/audit/score.py`` writes them)."""
     out = {}
     flat = json.dumps(audit)
     for key in ("err_within_3px", "err_median", "focal_rel_err"):
