@@ -17,6 +17,7 @@ from endomix.errors import InputError
 from endomix.geometry import invert_pose, scale_intrinsics, scale_points
 from endomix.labels.depth import DepthLabelConfig, build_depth
 from endomix.labels.readers import get_reader
+from endomix.labels.sfm.colmap import estimate_sim3
 from endomix.report.audit import AuditConfig, align_trajectory, audit_dataset, camera_centres, umeyama
 from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import ClipRecord
@@ -171,11 +172,60 @@ def test_umeyama_recovers_scale_rotation_translation():
     src = rng.normal(size=(30, 3))
     dst = SIM_S * src @ SIM_R.T + SIM_T
     s, R, t = umeyama(src, dst)
-    assert abs(s - SIM_S) < 1e-12
-    np.testing.assert_allclose(R, SIM_R, atol=1e-12)
-    np.testing.assert_allclose(t, SIM_T, atol=1e-12)
+    assert abs(s - SIM_S) < 1e-9
+    np.testing.assert_allclose(R, SIM_R, atol=1e-9)
+    np.testing.assert_allclose(t, SIM_T, atol=1e-9)
     s, R, t = umeyama(src, dst + rng.normal(0, 0.01, dst.shape))
     assert abs(s - SIM_S) < 0.01 and np.abs(R - SIM_R).max() < 0.05
+    with pytest.raises(InputError, match="lie on a line"):
+        umeyama(np.outer(np.arange(5.0), [1, 2, 3]), np.outer(np.arange(5.0), [3, 2, 1]))
+
+
+@pytest.mark.parametrize("where", ["general", "plane_through_origin", "plane_off_origin"])
+def test_pycolmap_similarity_recovers_a_known_one_exactly(where):
+    """estimate_sim3 (pycolmap's Umeyama) gives back a known similarity, also for points on a plane through
+    the origin: COLMAP refuses those by the rank of the raw coordinates, the adapter moves them off it."""
+    rng = np.random.default_rng(4)
+    src = rng.normal(size=(12, 3)) * [3.0, 2.0, 1.0] + [0.5, -1.0, 2.0]
+    if where != "general":
+        src[:, 2] = 0.0 if where == "plane_through_origin" else 4.0
+    # the second one turns about z and does not translate: a plane z = 0 stays there (dst on it too)
+    for s0, R0, t0 in ((SIM_S, SIM_R, SIM_T), (2.5, Rotation.from_rotvec([0.0, 0.0, np.pi - 1e-3]).as_matrix(),
+                                             np.zeros(3))):
+        s, R, t = estimate_sim3(src, s0 * src @ R0.T + t0)
+        assert abs(s - s0) < 1e-6
+        np.testing.assert_allclose(R, R0, atol=1e-6)
+        np.testing.assert_allclose(t, t0, atol=1e-6)
+
+
+def test_pycolmap_similarity_is_the_least_squares_one():
+    """With noise no similarity fits exactly; the one found is the minimum of the squared distances:
+    moving any of its 7 parameters a little makes the fit worse."""
+    rng = np.random.default_rng(2)
+    src = rng.normal(size=(40, 3))
+    dst = SIM_S * src @ SIM_R.T + SIM_T + rng.normal(0, 0.05, (40, 3))
+    s, R, t = estimate_sim3(src, dst)
+
+    def cost(s_, R_, t_):
+        return float(np.sum((dst - (s_ * src @ R_.T + t_)) ** 2))
+
+    best = cost(s, R, t)
+    assert best > 0
+    for h in (1e-4, -1e-4):
+        assert cost(s + h, R, t) > best
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = h
+            assert cost(s, Rotation.from_rotvec(e).as_matrix() @ R, t) > best
+            assert cost(s, R, t + e) > best
+    assert abs(s - SIM_S) < 0.02
+    # collinear points leave the rotation about the line free: no answer, and malformed input is refused
+    line = np.outer(np.arange(6.0), [1.0, 2.0, 3.0]) + [5.0, 0.0, 0.0]
+    assert estimate_sim3(line, 2 * line) is None
+    with pytest.raises(InputError, match="N >= 3"):
+        estimate_sim3(src[:2], dst[:2])
+    with pytest.raises(InputError, match="two matching"):
+        estimate_sim3(src, dst[:-1])
 
 
 def test_alignment_of_a_straight_trajectory_uses_orientations():

@@ -8,28 +8,17 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.geometry import rotation_angle_deg
+from endomix.labels.sfm.colmap import estimate_sim3
 
 
-def umeyama(
-    src: np.ndarray, dst: np.ndarray, with_scale: bool = True
-) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991); points (N,3)."""
-    src = np.asarray(src, np.float64)
-    dst = np.asarray(dst, np.float64)
-    if len(src) != len(dst) or len(src) < 2:
-        raise InputError("alignment needs at least 2 matching points")
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
-    R = U @ S @ Vt
-    var_s = (xs**2).sum() / len(src)
-    s = float(np.trace(np.diag(D) @ S) / var_s) if with_scale and var_s > 0 else 1.0
-    t = mu_d - s * R @ mu_s
-    return s, R, t
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991; COLMAP's, through
+    :func:`endomix.labels.sfm.colmap.estimate_sim3`); points (N,3), N >= 3, neither set on a line."""
+    est = estimate_sim3(src, dst)
+    if est is None:
+        raise InputError("the points to align lie on a line (or are one point), which leaves the rotation about "
+                         "it free; align at least 3 points that are not collinear")
+    return est
 
 
 def camera_centres(cam_from_world: np.ndarray) -> np.ndarray:
@@ -42,9 +31,10 @@ def camera_centres(cam_from_world: np.ndarray) -> np.ndarray:
 def align_trajectory(sfm_cam_from_world: np.ndarray, gt_cam_from_world: np.ndarray) -> dict[str, Any]:
     """Align SfM cameras to the ground truth by a similarity on camera centres; errors after it.
 
-    When the centres are nearly collinear (a scope moving straight), the rotation about the line is
-    not determined by them: the rotation is then taken from the camera orientations instead (the
-    chordal mean of R_gt R_sfm^T) and scale and translation refitted. ``method`` says which.
+    The similarity is Umeyama's (COLMAP's, :func:`umeyama`). When the centres are nearly collinear (a
+    scope moving straight; or the ground truth's are exactly), the rotation about the line is not
+    determined by them: the rotation is then taken from the camera orientations instead (the chordal
+    mean of R_gt R_sfm^T) and scale and translation refitted. ``method`` says which.
     """
     c_sfm = camera_centres(sfm_cam_from_world)
     c_gt = camera_centres(gt_cam_from_world)
@@ -58,10 +48,12 @@ def align_trajectory(sfm_cam_from_world: np.ndarray, gt_cam_from_world: np.ndarr
             "rot_err_deg_median": None,
             "rot_err_deg_max": None,
         }
-    s, R, t = umeyama(c_sfm, c_gt)
     sv = np.linalg.svd(c_sfm - c_sfm.mean(0), compute_uv=False)
-    method = "umeyama"
-    if sv[0] <= 0 or sv[1] / sv[0] < 1e-2:
+    est = None if sv[0] <= 0 or sv[1] / sv[0] < 1e-2 else estimate_sim3(c_sfm, c_gt)
+    if est is not None:
+        s, R, t = est
+        method = "umeyama"
+    else:  # SfM (or ground-truth) centres on a line
         # R_gt_c2w = R_align R_sfm_c2w  =>  R_align ~ R_gt_c2w R_sfm_c2w^T = R_gt_cw^T R_sfm_cw
         M = np.einsum("nji,njk->ik", gt_cam_from_world[:, :3, :3], sfm_cam_from_world[:, :3, :3])
         U, _, Vt = np.linalg.svd(M)
