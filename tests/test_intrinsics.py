@@ -96,6 +96,19 @@ def test_read_mask_resizes_same_aspect_and_refuses_others(tmp_path):
         read_mask(str(tmp_path / "none.png"), 10, 10)
 
 
+def test_read_mask_without_resize_refuses_another_size(tmp_path):
+    """The dataset readers' use (resize=False): a mask must have the frames' size exactly."""
+    m = np.zeros((20, 30), np.uint8)
+    m[5:15, 10:20] = 255
+    cv2.imwrite(str(tmp_path / "fov_mask.png"), m)
+    with pytest.raises(InputError, match=r"^FOV mask .*fov_mask.png is 30x20 but the frames are 15x10; pass a mask"):
+        read_mask(tmp_path / "fov_mask.png", 15, 10, resize=False, what="FOV mask")
+    same = read_mask(tmp_path / "fov_mask.png", 30, 20, resize=False)
+    assert same.shape == (20, 30) and same.sum() == 100
+    # no size given (``endomix match --mask0``): the mask as stored
+    assert np.array_equal(read_mask(tmp_path / "fov_mask.png"), same)
+
+
 @pytest.fixture(scope="module")
 def sim_graph(sim24):
     """The shared 24-frame 160 px simulated clip (true f = 54 px, FOV 110 deg), SIFT-matched once."""

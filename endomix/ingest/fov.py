@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -291,25 +292,32 @@ def _overlays(
     return cv2.dilate(overlay.astype(np.uint8), _kernel(r)).astype(bool) & base
 
 
-def read_mask(path: str, width: int, height: int) -> np.ndarray:
-    """A known FOV mask (an image, white = inside) at ``width`` x ``height``, bool.
+def read_mask(path: str | Path, width: int | None = None, height: int | None = None, *, resize: bool = True,
+              what: str = "--mask") -> np.ndarray:
+    """A known FOV mask (an image, white = inside) as bool (H, W): the one mask reader of the toolkit.
 
-    A mask of another size with the same aspect ratio (within 1%) is resized (nearest neighbour), so
-    the mask of the original video serves clips cut at a smaller size. Raises InputError otherwise.
+    With ``width`` and ``height`` the mask must have that size: with ``resize`` a mask of another size
+    with the same aspect ratio (within 1%) is resized (nearest neighbour), so the mask of the original
+    video serves clips cut at a smaller size; without it any other size is refused. A mask with
+    nothing inside is refused. ``what`` names the mask in the messages (the flag, or the file's role).
+    Raises InputError.
     """
     from endomix.errors import InputError
     from endomix.imagefiles import imread
 
     m = imread(path, cv2.IMREAD_GRAYSCALE)
     if m is None:
-        raise InputError(f"--mask {path}: cannot read it as an image; pass a PNG, white inside the view")
+        raise InputError(f"{what} {path}: cannot read it as an image; pass a PNG, white inside the view")
     mh, mw = m.shape
-    if (mw, mh) != (width, height):
+    if width is not None and height is not None and (mw, mh) != (width, height):
+        if not resize:
+            raise InputError(f"{what} {path} is {mw}x{mh} but the frames are {width}x{height}; pass a mask of "
+                             "the frames' size")
         if abs(mw / mh - width / height) > 0.01 * width / height:
-            raise InputError(f"--mask {path} is {mw}x{mh} but the frames are {width}x{height} "
+            raise InputError(f"{what} {path} is {mw}x{mh} but the frames are {width}x{height} "
                              "(another aspect ratio); pass the mask of this video")
         m = cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
     out = m > 127
     if not out.any():
-        raise InputError(f"--mask {path} is all black (nothing inside the view); white marks the view")
+        raise InputError(f"{what} {path} is all black (nothing inside the view); white marks the view")
     return out

@@ -23,6 +23,7 @@ chunked heatmap search: dense or coarse-to-fine argmax, cycle check); ``verify``
 (:func:`match_files`, the ``endomix match`` driver). This package re-exports their public names.
 """
 
+from endomix.ingest.fov import read_mask
 from matcher.inference.config import MatchConfig
 from matcher.inference.dense import dense_argmax, match_descriptors, predict_points, search, window_argmax
 from matcher.inference.driver import match_files
@@ -31,7 +32,6 @@ from matcher.inference.images import (
     detect_keypoints,
     fov_mask_for,
     read_image,
-    read_mask,
     resize_pair_input,
     sequence_images,
     sequence_pairs,

@@ -14,9 +14,10 @@ import torch
 
 from endomix.config import to_dict
 from endomix.errors import InputError
+from endomix.ingest.fov import read_mask
 from endomix.paths import atomic_write
 from matcher.inference.config import MatchConfig
-from matcher.inference.images import fov_mask_for, read_image, read_mask, sequence_images, sequence_pairs
+from matcher.inference.images import fov_mask_for, read_image, sequence_images, sequence_pairs
 from matcher.inference.pair import match_pair
 from matcher.inference.results import MatchResult, draw_matches, save_matches, save_png
 from matcher.inference.verify import ransac_inliers
@@ -60,7 +61,8 @@ def match_files(model: Any, cfg: MatchConfig, images: list[Path] | None = None,
         paths = list(images or [])
         pairs = [(0, 1)]
     imgs = [read_image(p) for p in paths]
-    given = [read_mask(m) if m else None for m in (mask0, mask1)] if sequence is None else []
+    given = ([read_mask(m, what=f"--mask{i}") if m else None for i, m in enumerate((mask0, mask1))]
+             if sequence is None else [])
     masks = [fov_mask_for(im, given[i] if i < len(given) else None, cfg.fov) for i, im in enumerate(imgs)]
     rows = []
     for a, b in progress(pairs, desc="match", total=len(pairs)):

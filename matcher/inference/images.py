@@ -1,4 +1,7 @@
-"""Images, field-of-view masks, image sequences and pairs, and source keypoints (SIFT or grid)."""
+"""Images, field-of-view masks, image sequences and pairs, and source keypoints (SIFT or grid).
+
+Mask files are read by :func:`endomix.ingest.fov.read_mask` (re-exported by ``matcher.inference``).
+"""
 
 from __future__ import annotations
 
@@ -21,14 +24,6 @@ def read_image(path: str | Path) -> np.ndarray:
     if img is None:
         raise InputError(f"cannot read image {path}; pass a PNG or JPEG file")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def read_mask(path: str | Path) -> np.ndarray:
-    """A 0/255 mask PNG as bool (H, W)."""
-    m = imread(path, cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise InputError(f"cannot read mask {path}; pass a PNG with 0 outside and 255 inside the FOV")
-    return m > 127
 
 
 def fov_mask_for(img: np.ndarray, mask: np.ndarray | None, mode: str) -> np.ndarray:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.ingest.fov import read_mask
 from endomix.labels.readers.common import (
     DepthSequence,
     depth_image_loader,
@@ -36,7 +37,6 @@ from endomix.labels.readers.common import (
     matching_files,
     numbered_frames,
     poses_for_frames,
-    read_mask,
     read_matrix_txt,
     read_rgb,
     require_file,
@@ -99,7 +99,7 @@ def open_sequence(
     mask = np.ones((h, w), bool)
     mask_path = next((folder / n for n in ("fov_mask.png", "mask.png") if (folder / n).is_file()), None)
     if mask_path is not None:
-        mask = read_mask(mask_path, (h, w))
+        mask = read_mask(mask_path, w, h, resize=False, what="FOV mask")
     scale = DEPTH_SCALE if depth_scale is None else float(depth_scale)
     # 65535 is invalid too: clipped at the 100 mm far plane.
     load_depth = depth_image_loader(depth_paths, (h, w), scale, channel=0)

@@ -216,16 +216,6 @@ def read_matrix_txt(path: Path, what: str = "intrinsics") -> np.ndarray:
     return K
 
 
-def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    """A 0/255 PNG mask as bool, checked against the frame shape (H, W)."""
-    m = imread(path, cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise InputError(f"cannot read mask {path}")
-    if m.shape != shape:
-        raise InputError(f"{path}: mask is {m.shape[1]}x{m.shape[0]} but frames are {shape[1]}x{shape[0]}")
-    return m > 127
-
-
 def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
     """(N,4) quaternions (x, y, z, w) to (N,3,3) rotation matrices (normalised first)."""
     q = np.asarray(q, dtype=np.float64)

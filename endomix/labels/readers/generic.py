@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.ingest.fov import read_mask
 from endomix.labels.readers.common import (
     DepthSequence,
     check_poses,
     frame_loader,
     numbered_frames,
-    read_mask,
     read_matrix_txt,
     read_rgb,
     require_file,
@@ -79,7 +79,7 @@ def open_sequence(
     if depth.shape[1:] != (h, w):
         raise InputError(f"{depth_path}: depth is {depth.shape[2]}x{depth.shape[1]} but frames are {w}x{h}")
     mask = (
-        read_mask(folder / "fov_mask.png", (h, w))
+        read_mask(folder / "fov_mask.png", w, h, resize=False, what="FOV mask")
         if (folder / "fov_mask.png").is_file()
         else np.ones((h, w), bool)
     )
