@@ -132,3 +132,18 @@ def test_cuda_alignment_agrees_with_cpu(bladder_frames):
     assert np.mean(a == b) >= 0.98
     both = a & b
     assert np.mean(np.hypot(*(cpu[0][both] - gpu[0][both]).T) < 0.01) >= 0.95
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal of cuda where torch sees no GPU")
+def test_align_many_takes_the_toolkit_device_rule():
+    """``device`` goes through endomix.features.device.resolve_device: None and auto run (on the CPU
+    here), cuda without a GPU is the one-line user error."""
+    from endomix.errors import InputError
+
+    empty = (np.zeros((0, 17, 17), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
+             np.zeros((0, 2, 2)), np.zeros((0, 2)), {}, AlignSettings())
+    for device in (None, "auto", "cpu"):
+        xy, cc = align_many(*empty, device=device)
+        assert xy.shape == (0, 2) and cc.shape == (0,)
+    with pytest.raises(InputError, match="torch sees no CUDA GPU"):
+        align_many(*empty, device="cuda")

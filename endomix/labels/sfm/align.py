@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from endomix.features.device import resolve_device
+
 
 @dataclass(frozen=True)
 class AlignSettings:
@@ -46,13 +48,6 @@ class AlignSettings:
     give_up_margin_px: float | None = 2.0
     give_up_ncc: float | None = None
     give_up_after: int = 10
-
-
-def resolve_device(device: str | None) -> torch.device:
-    """``"auto"``/None: CUDA when available, else the CPU; otherwise the named device."""
-    if device in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 def frame_tensor(gray: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -238,7 +233,7 @@ def align_many(templates: np.ndarray, template_of: np.ndarray, frame_of: np.ndar
 
     from endomix.progress import progress
 
-    dev = resolve_device(device)
+    dev = torch.device(resolve_device(device or "auto"))  # None: auto, as before
     N = len(frame_of)
     xy = np.full((N, 2), np.nan)
     cc = np.full(N, np.nan)
