@@ -94,17 +94,28 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def bilinear_sample(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Sample a (H,W) float array at (N,2) pixel coordinates; NaN outside the image."""
+def bilinear_sample(img: np.ndarray, xy: np.ndarray, outside: str = "nan") -> np.ndarray:
+    """Sample a (H,W) or (H,W,C) array at (N,2) pixel coordinates, bilinearly: (N,) or (N,C) float64.
+
+    The one bilinear sampler of the toolkit. A point outside [0, W-1] x [0, H-1] gets NaN
+    (``outside="nan"``) or, with ``"clamp"``, the value at the nearest point of that rectangle (the
+    border value, as for a displacement field). A non-finite point gets NaN either way.
+    """
+    if outside not in ("nan", "clamp"):
+        raise ValueError(f"outside must be 'nan' or 'clamp', got {outside!r}")
     h, w = img.shape[:2]
     x, y = xy[:, 0], xy[:, 1]
-    out = np.full(len(xy), np.nan)
+    if outside == "clamp":
+        x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+    out = np.full((len(xy), *img.shape[2:]), np.nan)
     ok = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
     x0 = np.floor(x[ok]).astype(np.int64)
     y0 = np.floor(y[ok]).astype(np.int64)
     x1 = np.minimum(x0 + 1, w - 1)
     y1 = np.minimum(y0 + 1, h - 1)
     fx, fy = x[ok] - x0, y[ok] - y0
+    if img.ndim == 3:
+        fx, fy = fx[:, None], fy[:, None]
     a = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
     b = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
     out[ok] = a * (1 - fy) + b * fy

@@ -35,7 +35,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from endomix.errors import InputError
-from endomix.geometry import scale_points
+from endomix.geometry import bilinear_sample, scale_points
 from endomix.shards import ShardDataset
 from endomix.shards.reader import open_shard
 
@@ -157,20 +157,6 @@ def elastic_field(rng: np.random.Generator, height: int, width: int, alpha: floa
     return cv2.resize(ctrl, (width, height), interpolation=cv2.INTER_CUBIC)
 
 
-def _bilinear_clamped(field2: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Sample an (H,W,C) array at (N,2) float pixel positions, clamping to the border."""
-    h, w = field2.shape[:2]
-    x = np.clip(xy[:, 0], 0, w - 1)
-    y = np.clip(xy[:, 1], 0, h - 1)
-    x0 = np.minimum(np.floor(x).astype(np.int64), w - 2 if w > 1 else 0)
-    y0 = np.minimum(np.floor(y).astype(np.int64), h - 2 if h > 1 else 0)
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    a = field2[y0, x0] * (1 - fx) + field2[y0, x1] * fx
-    b = field2[y1, x0] * (1 - fx) + field2[y1, x1] * fx
-    return a * (1 - fy) + b * fy
-
-
 def invert_backward_map(
     U: np.ndarray, points: np.ndarray, iters: int = 30, tol: float = 0.05
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -184,8 +170,8 @@ def invert_backward_map(
     Uf = U.astype(np.float64)
     y = p.copy()
     for _ in range(iters):
-        y = p - _bilinear_clamped(Uf, y)
-    resid = np.linalg.norm(y + _bilinear_clamped(Uf, y) - p, axis=1)
+        y = p - bilinear_sample(Uf, y, outside="clamp")
+    resid = np.linalg.norm(y + bilinear_sample(Uf, y, outside="clamp") - p, axis=1)
     h, w = U.shape[:2]
     inside = (y[:, 0] >= 0) & (y[:, 0] <= w - 1) & (y[:, 1] >= 0) & (y[:, 1] <= h - 1)
     return y, (resid < tol) & inside

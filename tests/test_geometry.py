@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from endomix import geometry as g
 
@@ -52,6 +53,16 @@ def test_bilinear_sample():
     v = g.bilinear_sample(img, np.array([[0.0, 0.0], [1.5, 0.5], [3.0, 2.0], [3.5, 0.0]]))
     np.testing.assert_allclose(v[:3], [0.0, 3.5, 11.0])
     assert np.isnan(v[3])
+    # clamped: a point off the image takes the nearest border value; channels are sampled alike
+    pts = np.array([[3.5, 0.0], [-1.0, 5.0], [1.5, 0.5], [np.nan, 1.0]])
+    c = g.bilinear_sample(img, pts, outside="clamp")
+    np.testing.assert_allclose(c[:3], [3.0, 8.0, 3.5])
+    assert np.isnan(c[3])
+    two = g.bilinear_sample(np.stack([img, -img], axis=-1), pts, outside="clamp")
+    assert two.shape == (4, 2)
+    np.testing.assert_allclose(two[:3], np.stack([c[:3], -c[:3]], axis=1))
+    with pytest.raises(ValueError, match="outside"):
+        g.bilinear_sample(img, pts, outside="wrap")
 
 
 def test_mask_helpers_use_nearest_pixel_centre_and_border():

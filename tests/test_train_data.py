@@ -170,9 +170,7 @@ def test_elastic_points_satisfy_the_backward_map():
     p = rng.uniform(5, 122, (500, 2))
     y, ok = invert_backward_map(U, p)
     assert ok.mean() > 0.98
-    from matcher.data import _bilinear_clamped
-
-    resid = np.linalg.norm(y + _bilinear_clamped(U.astype(np.float64), y) - p, axis=1)
+    resid = np.linalg.norm(y + bilinear_sample(U.astype(np.float64), y, outside="clamp") - p, axis=1)
     assert resid[ok].max() < 0.05
     # The image content moves with the points: a smooth image sampled at the new positions of the
     # warped image equals the original at the old positions.

@@ -48,7 +48,7 @@ import numpy as np
 from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
-from endomix.geometry import inside_mask
+from endomix.geometry import bilinear_sample, inside_mask
 from endomix.labels.sources import collect_sources, load_source, square_crop_resize
 from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import ClipRecord
@@ -215,22 +215,6 @@ def jacobian_figures(H: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndar
     return aniso, det
 
 
-def _bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear interpolation of a (C,H,W) field at (N,2) points inside [0, W-1] x [0, H-1]."""
-    _, h, w = field.shape
-    x = xy[:, 0]
-    y = xy[:, 1]
-    x0 = np.clip(np.floor(x).astype(np.int64), 0, w - 2)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, h - 2)
-    fx = (x - x0)[None]
-    fy = (y - y0)[None]
-    f00 = field[:, y0, x0]
-    f01 = field[:, y0, x0 + 1]
-    f10 = field[:, y0 + 1, x0]
-    f11 = field[:, y0 + 1, x0 + 1]
-    return ((f00 * (1 - fx) + f01 * fx) * (1 - fy) + (f10 * (1 - fx) + f11 * fx) * fy).T
-
-
 def elastic_field(rng: np.random.Generator, size: int, alpha: float, sigma: float) -> np.ndarray:
     """A smooth random backward displacement (2, size, size), float64, max |d| = alpha px.
 
@@ -345,7 +329,8 @@ def sample_correspondences(mask_t: np.ndarray, mask_s: np.ndarray, Hinv: np.ndar
     yt += rng.uniform(-0.5, 0.5, yt.shape)
     yt[:, 0] = np.clip(yt[:, 0], 0, w - 1)
     yt[:, 1] = np.clip(yt[:, 1], 0, h - 1)
-    pre = yt if field is None else yt + _bilinear(field, yt)
+    # yt lies in [0, size-1]^2 (clipped above), so clamping never moves a point
+    pre = yt if field is None else yt + bilinear_sample(np.moveaxis(field, 0, -1), yt, outside="clamp")
     xs = apply_h(Hinv, pre)
     keep = inside_mask(mask_s, xs) & inside_mask(mask_t, yt)
     out = np.concatenate([xs[keep], yt[keep]], axis=1)[:n]
