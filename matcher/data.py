@@ -35,7 +35,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from endomix.errors import InputError
-from endomix.geometry import bilinear_sample, scale_points
+from endomix.geometry import bilinear_sample, project_h, scale_points
 from endomix.shards import ShardDataset
 from endomix.shards.reader import open_shard
 
@@ -240,8 +240,7 @@ def apply_warp(
     img = cv2.warpPerspective(image, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     m = cv2.warpPerspective(mask.astype(np.uint8), H, (w, h), flags=cv2.INTER_NEAREST,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-    p = np.c_[np.asarray(points, np.float64).reshape(-1, 2), np.ones(len(points))] @ H.T
-    return img, m, p[:, :2] / p[:, 2:]
+    return img, m, project_h(H, np.asarray(points, np.float64).reshape(-1, 2))
 
 
 # --------------------------------------------------------------------------------------------------

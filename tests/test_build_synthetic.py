@@ -13,11 +13,10 @@ from typer.testing import CliRunner
 
 from endomix.cli import app
 from endomix.config import load_config
-from endomix.geometry import bilinear_sample
+from endomix.geometry import bilinear_sample, project_h
 from endomix.labels.sources import collect_sources, load_source, square_crop_resize
 from endomix.labels.synthetic import (
     SyntheticConfig,
-    apply_h,
     build_synthetic,
     failed_pairs,
     make_pair,
@@ -62,8 +61,32 @@ def test_opencv_warp_uses_integer_pixel_centres():
     out = cv2.warpPerspective(blob.astype(np.float64), H, (size * 2, size * 2), flags=cv2.INTER_LINEAR)
     X, Y = np.meshgrid(np.arange(size * 2), np.arange(size * 2))
     cen = np.array([(out * X).sum() / out.sum(), (out * Y).sum() / out.sum()])
-    np.testing.assert_allclose(cen, apply_h(H, p[None])[0], atol=0.03)
+    np.testing.assert_allclose(cen, project_h(H, p[None])[0], atol=0.03)
 
+
+
+def test_drawn_homography_takes_the_image_corners_to_the_moved_corners():
+    """sample_homography's H (cv2.getPerspectiveTransform, float32 corners) sends the image corners to
+    the corners it drew, to float32 rounding; the draws are repeated here from the same seed."""
+    import math
+
+    from endomix.labels.synthetic import image_corners, sample_homography
+
+    cfg, size = SyntheticConfig(), 384
+    for seed in range(5):
+        H = sample_homography(np.random.default_rng(seed), size, cfg)
+        rng = np.random.default_rng(seed)
+        ang = math.radians(rng.uniform(-cfg.rotation_deg, cfg.rotation_deg))
+        ls = math.log(cfg.scale)
+        k = math.exp(rng.uniform(-ls, ls))
+        t = rng.uniform(-cfg.translation, cfg.translation, 2) * size
+        pert = rng.uniform(-cfg.corner_perturb, cfg.corner_perturb, (4, 2)) * size
+        R = k * np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+        c = (size - 1) / 2.0
+        dst = (image_corners(size) - c) @ R.T + c + t + pert
+        assert H[2, 2] == 1.0
+        err = np.abs(project_h(H, image_corners(size)) - dst).max()
+        assert err < 1e-4, err
 
 def test_build_is_sound_and_labels_are_exact(built, sources):
     assert verify_dataset(built) == []
@@ -79,7 +102,7 @@ def test_build_is_sound_and_labels_are_exact(built, sources):
         assert p.frames == (0, 1 + i % 2)
         assert p.corr.dtype == np.float32 and len(p.corr) == 300
         c = p.corr.astype(np.float64)
-        err = np.linalg.norm(apply_h(p.homography, c[:, :2]) - c[:, 2:], axis=1)
+        err = np.linalg.norm(project_h(p.homography, c[:, :2]) - c[:, 2:], axis=1)
         assert err.max() < 0.01
         # Sub-pixel jitter: coordinates are not on the integer grid.
         assert np.mean(c[:, 2] != np.round(c[:, 2])) > 0.95
@@ -142,10 +165,10 @@ def test_elastic_labels_are_exact(sources, tmp_path):
             c = p.corr.astype(np.float64)
             y = c[:, 2:]
             disp = np.stack([bilinear_sample(pair.field[k], y) for k in range(2)], axis=1)
-            expect = apply_h(np.linalg.inv(p.homography), y + disp)
+            expect = project_h(np.linalg.inv(p.homography), y + disp)
             assert np.abs(expect - c[:, :2]).max() < 0.01
             # The field really moves the points: plain H^-1 would be off by up to alpha px.
-            plain = apply_h(np.linalg.inv(p.homography), y)
+            plain = project_h(np.linalg.inv(p.homography), y)
             assert np.linalg.norm(plain - c[:, :2], axis=1).max() > 0.5
             g_s = cv2.cvtColor(p.image_s, cv2.COLOR_RGB2GRAY).astype(np.float64)
             g_t = cv2.cvtColor(p.image_t, cv2.COLOR_RGB2GRAY).astype(np.float64)
@@ -248,6 +271,6 @@ def test_clip_folder_source(bladder_frames, tmp_path):
     for i in range(3):
         p = ds[i]
         c = p.corr.astype(np.float64)
-        assert np.linalg.norm(apply_h(p.homography, c[:, :2]) - c[:, 2:], axis=1).max() < 0.01
+        assert np.linalg.norm(project_h(p.homography, c[:, :2]) - c[:, 2:], axis=1).max() < 0.01
         xi, yi = np.rint(c[:, 0]).astype(int), np.rint(c[:, 1]).astype(int)
         assert p.mask_s[yi, xi].all()

@@ -15,8 +15,8 @@ from torch.utils.data import DataLoader
 
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
-from endomix.geometry import bilinear_sample, scale_points
-from endomix.labels.synthetic import SyntheticConfig, apply_h, build_synthetic
+from endomix.geometry import bilinear_sample, project_h, scale_points
+from endomix.labels.synthetic import SyntheticConfig, build_synthetic
 from endomix.shards import ShardDataset
 from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import ClipRecord
@@ -87,7 +87,7 @@ def test_items_are_resized_and_points_follow_the_homography(synth):
     # Back to the stored 160 px frame, through H, and down again: the labels are exact.
     s = 160 / 128
     ps = scale_points(item["pts_s"].numpy(), s, s)
-    pt = scale_points(apply_h(raw.homography, ps), 1 / s, 1 / s)
+    pt = scale_points(project_h(raw.homography, ps), 1 / s, 1 / s)
     np.testing.assert_allclose(pt, item["pts_t"].numpy(), atol=2e-3)
     # Every sampled point is inside both resized masks.
     for key_p, key_m in (("pts_s", "mask_s"), ("pts_t", "mask_t")):

@@ -6,7 +6,7 @@ homography ``H`` (source pixel -> target pixel, integer pixel centres) is drawn 
 generator: a similarity about the image centre (rotation ``U(-r, r)`` degrees, scale log-uniform in
 ``[1/s, s]``, translation ``U(-t, t) * size`` in x and y) followed by independent moves of the four
 image corners by ``U(-p, p) * size`` in x and y; ``H`` is the exact 4-point homography from the image
-corners to the moved corners.
+corners to the moved corners (``cv2.getPerspectiveTransform``).
 
 A draw is rejected and redrawn (at most ``max_retries`` times) when the moved quad is not convex
 or flips orientation, when the local distortion over the source FOV is too strong (the ratio of the
@@ -48,7 +48,7 @@ import numpy as np
 from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
-from endomix.geometry import bilinear_sample, inside_mask
+from endomix.geometry import bilinear_sample, inside_mask, project_h
 from endomix.labels.sources import collect_sources, load_source, square_crop_resize
 from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import ClipRecord
@@ -143,25 +143,6 @@ class SyntheticPair:
 # Geometry of one draw
 # --------------------------------------------------------------------------------------------------
 
-def homography_from_points(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The exact homography (h33 = 1) taking 4 points ``src`` (4,2) to ``dst`` (4,2), in float64."""
-    A = np.zeros((8, 8))
-    b = np.zeros(8)
-    for i, ((x, y), (u, v)) in enumerate(zip(src, dst, strict=True)):
-        A[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
-        A[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
-        b[2 * i], b[2 * i + 1] = u, v
-    h = np.linalg.solve(A, b)
-    return np.append(h, 1.0).reshape(3, 3)
-
-
-def apply_h(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Map (N,2) points through a 3x3 homography, in float64."""
-    xy = np.asarray(xy, dtype=np.float64)
-    p = xy @ H[:, :2].T + H[:, 2]
-    return p[:, :2] / p[:, 2:3]
-
-
 def image_corners(size: int) -> np.ndarray:
     """Corners of the image extent [-0.5, size-0.5]^2 (integer pixel centres), clockwise from top-left."""
     lo, hi = -0.5, size - 0.5
@@ -179,7 +160,9 @@ def sample_homography(rng: np.random.Generator, size: int, cfg: SyntheticConfig)
     R = s * np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
     src = image_corners(size)
     dst = (src - c) @ R.T + c + t + pert
-    return homography_from_points(src, dst)
+    # OpenCV solves the 4-point homography from float32 corners: H is exact for the corners as rounded
+    # (within 2e-5 px of the drawn ones at 384 px); the warp and the labels use that same H.
+    return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
 
 
 def _quad_ok(H: np.ndarray, size: int) -> bool:
@@ -188,7 +171,7 @@ def _quad_ok(H: np.ndarray, size: int) -> bool:
     w = src @ H[2, :2] + H[2, 2]
     if np.any(w <= 0):
         return False
-    q = apply_h(H, src)
+    q = project_h(H, src)
     e = np.roll(q, -1, axis=0) - q
     cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
     return bool(np.all(cross > 0))
@@ -253,7 +236,7 @@ def _score(H: np.ndarray, size: int, cfg: SyntheticConfig, jac_pts: np.ndarray, 
     amax = float(aniso.max())
     area = (float(det.min()), float(det.max()))
     target = cam_fov if cfg.mask_target_with_fov else np.ones_like(cam_fov)
-    overlap = float(inside_mask(target, apply_h(H, ov_pts)).mean())
+    overlap = float(inside_mask(target, project_h(H, ov_pts)).mean())
     ok = (amax <= cfg.max_anisotropy and cfg.area_ratio[0] <= area[0] and area[1] <= cfg.area_ratio[1]
           and overlap >= cfg.min_overlap)
     return ok, overlap, amax, area
@@ -290,7 +273,7 @@ def make_pair(src: np.ndarray, src_mask: np.ndarray, rng: np.random.Generator, c
         field = elastic_field(rng, size, cfg.elastic_alpha, cfg.elastic_sigma)
         xs, ys = np.meshgrid(np.arange(size, dtype=np.float64), np.arange(size, dtype=np.float64))
         pre = np.stack([(xs + field[0]).ravel(), (ys + field[1]).ravel()], axis=1)
-        back = apply_h(Hinv, pre)
+        back = project_h(Hinv, pre)
         mx = back[:, 0].reshape(size, size).astype(np.float32)
         my = back[:, 1].reshape(size, size).astype(np.float32)
         warped = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -331,7 +314,7 @@ def sample_correspondences(mask_t: np.ndarray, mask_s: np.ndarray, Hinv: np.ndar
     yt[:, 1] = np.clip(yt[:, 1], 0, h - 1)
     # yt lies in [0, size-1]^2 (clipped above), so clamping never moves a point
     pre = yt if field is None else yt + bilinear_sample(np.moveaxis(field, 0, -1), yt, outside="clamp")
-    xs = apply_h(Hinv, pre)
+    xs = project_h(Hinv, pre)
     keep = inside_mask(mask_s, xs) & inside_mask(mask_t, yt)
     out = np.concatenate([xs[keep], yt[keep]], axis=1)[:n]
     return out.astype(np.float32)
