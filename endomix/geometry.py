@@ -141,3 +141,28 @@ def erode_mask(mask: np.ndarray, px: int) -> np.ndarray:
     padded = np.pad(m.astype(np.uint8), px, constant_values=0)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     return cv2.erode(padded, k)[px:-px, px:-px].astype(bool)
+
+
+def ransac_inliers(xy0: np.ndarray, xy1: np.ndarray, method: str = "fundamental", threshold: float = 5.0,
+                   confidence: float = 0.999, max_iters: int = 10000, seed: int | None = None) -> np.ndarray:
+    """RANSAC inlier mask (M,) bool of matches ``xy0`` -> ``xy1``: fundamental matrix (>= 8 matches) or
+    homography (>= 4), ``threshold`` in pixels.
+
+    Too few matches, or a failed estimate, gives no inliers. ``seed`` seeds OpenCV's global generator
+    first (``cv2.setRNGSeed``), for callers that pin it per pair.
+    """
+    n = len(xy0)
+    need = 8 if method == "fundamental" else 4
+    if n < need:
+        return np.zeros(n, bool)
+    p0 = np.ascontiguousarray(xy0, np.float64)
+    p1 = np.ascontiguousarray(xy1, np.float64)
+    if seed is not None:
+        cv2.setRNGSeed(int(seed))
+    if method == "fundamental":
+        model, mask = cv2.findFundamentalMat(p0, p1, cv2.FM_RANSAC, threshold, confidence, max_iters)
+    else:
+        model, mask = cv2.findHomography(p0, p1, cv2.RANSAC, threshold, maxIters=max_iters, confidence=confidence)
+    if model is None or mask is None or len(mask) != n:
+        return np.zeros(n, bool)
+    return mask.ravel().astype(bool)

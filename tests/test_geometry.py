@@ -74,3 +74,18 @@ def test_mask_helpers_use_nearest_pixel_centre_and_border():
     e = g.erode_mask(full, 1)
     assert not e[0].any() and not e[:, 0].any() and e[1:4, 1:5].all()
     assert g.erode_mask(m, 0).tolist() == m.tolist()
+
+
+def test_ransac_inliers_finds_the_outliers_and_refuses_too_few():
+    rng = np.random.default_rng(0)
+    H = np.array([[1.1, 0.05, 4.0], [-0.03, 0.95, -2.0], [1e-4, 0.0, 1.0]])
+    xy0 = rng.uniform(0, 300, (60, 2))
+    xy1 = g.project_h(H, xy0)
+    xy1[:10] += rng.uniform(30, 60, (10, 2))  # ten gross outliers
+    want = np.r_[np.zeros(10, bool), np.ones(50, bool)]
+    assert np.array_equal(g.ransac_inliers(xy0, xy1, "homography", 1.0), want)
+    # the same with a pinned seed, and by the fundamental matrix (a homography is one of its cases)
+    assert np.array_equal(g.ransac_inliers(xy0, xy1, "homography", 1.0, seed=3), want)
+    assert g.ransac_inliers(xy0, xy1, "fundamental", 1.0, seed=3)[10:].all()
+    assert not g.ransac_inliers(xy0[:7], xy1[:7], "fundamental").any()
+    assert not g.ransac_inliers(xy0[:3], xy1[:3], "homography").any()

@@ -17,12 +17,14 @@ docs/matching.md.
 
 Modules, in the order a pair flows through them: ``config`` (:class:`MatchConfig`); ``models``
 (device, :func:`load_model`); ``images`` (images, masks, sequences, keypoints); ``dense`` (the
-chunked heatmap search: dense or coarse-to-fine argmax, cycle check); ``verify`` (RANSAC);
-``pair`` (:func:`match_pair`); ``results`` (:class:`MatchResult`, saving, loading, drawing);
-``seed`` (the build-sfm seed matcher, registered as ``endomatcher`` on import); ``driver``
-(:func:`match_files`, the ``endomix match`` driver). This package re-exports their public names.
+chunked heatmap search: dense or coarse-to-fine argmax, cycle check); ``pair`` (:func:`match_pair`,
+RANSAC by :func:`endomix.geometry.ransac_inliers`); ``results`` (:class:`MatchResult`, saving,
+loading, drawing); ``seed`` (the build-sfm seed matcher, registered as ``endomatcher`` on import);
+``driver`` (:func:`match_files`, the ``endomix match`` driver). This package re-exports their public
+names, and ``ransac_inliers`` and ``read_mask`` (:func:`endomix.ingest.fov.read_mask`).
 """
 
+from endomix.geometry import ransac_inliers
 from endomix.ingest.fov import read_mask
 from matcher.inference.config import MatchConfig
 from matcher.inference.dense import dense_argmax, match_descriptors, predict_points, search, window_argmax
@@ -40,7 +42,6 @@ from matcher.inference.models import load_model, model_input_size, resolve_devic
 from matcher.inference.pair import descriptors, match_pair, prepare_pair, to_input
 from matcher.inference.results import MatchResult, draw_matches, load_matches, save_matches, save_png
 from matcher.inference.seed import EndoMatcherSeedMatcher
-from matcher.inference.verify import ransac_inliers
 
 __all__ = [
     "EndoMatcherSeedMatcher",

@@ -14,13 +14,13 @@ import torch
 
 from endomix.config import to_dict
 from endomix.errors import InputError
+from endomix.geometry import ransac_inliers
 from endomix.ingest.fov import read_mask
 from endomix.paths import atomic_write
 from matcher.inference.config import MatchConfig
 from matcher.inference.images import fov_mask_for, read_image, sequence_images, sequence_pairs
 from matcher.inference.pair import match_pair
 from matcher.inference.results import MatchResult, draw_matches, save_matches, save_png
-from matcher.inference.verify import ransac_inliers
 
 log = logging.getLogger(__name__)
 

@@ -11,13 +11,12 @@ from torch import Tensor
 
 from endomix.config import to_dict
 from endomix.errors import InputError
-from endomix.geometry import erode_mask, scale_points
+from endomix.geometry import erode_mask, ransac_inliers, scale_points
 from matcher.inference.config import MatchConfig
 from matcher.inference.dense import match_descriptors
 from matcher.inference.images import detect_keypoints, fov_mask_for, resize_pair_input
 from matcher.inference.models import _sync_fn, model_input_size
 from matcher.inference.results import MatchResult
-from matcher.inference.verify import ransac_inliers
 
 
 def to_input(img: np.ndarray, device: str) -> Tensor:

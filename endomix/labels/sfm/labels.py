@@ -35,11 +35,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from endomix.geometry import inside_mask, project, transform
+from endomix.geometry import inside_mask, project, ransac_inliers, transform
 from endomix.labels.sfm import colmap
 from endomix.labels.sfm.colmap import SparseModel
 from endomix.labels.sfm.config import SfmConfig
@@ -203,18 +202,6 @@ def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: SfmConfig)
     return FrameView(xy, xy_pin, z, usable, visible)
 
 
-def ransac_inliers(p0: np.ndarray, p1: np.ndarray, px: float, confidence: float, seed: int) -> np.ndarray:
-    """Inlier mask of a seeded fundamental-matrix RANSAC (all False with fewer than 8 points)."""
-    if len(p0) < 8:
-        return np.zeros(len(p0), bool)
-    cv2.setRNGSeed(int(seed))
-    F, inl = cv2.findFundamentalMat(p0.astype(np.float64), p1.astype(np.float64), cv2.FM_RANSAC, px,
-                                    confidence, 10000)
-    if F is None or inl is None:
-        return np.zeros(len(p0), bool)
-    return inl.reshape(-1).astype(bool)
-
-
 def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float) -> np.ndarray:
     """(N,) bool: ``xt`` is more than ``px`` from the leave-one-out local affine prediction.
 
@@ -252,7 +239,8 @@ def _pair_labels(va: FrameView, vb: FrameView, cfg: SfmConfig, seed: int) -> tup
     vis = va.visible & vb.visible if cfg.require_target_visibility else va.visible
     ids = np.flatnonzero(vis & va.usable & vb.usable)
     n_cand = len(ids)
-    ids = ids[ransac_inliers(va.xy_pin[ids], vb.xy_pin[ids], cfg.ransac_px, cfg.ransac_confidence, seed)]
+    ids = ids[ransac_inliers(va.xy_pin[ids], vb.xy_pin[ids], "fundamental", cfg.ransac_px, cfg.ransac_confidence,
+                             seed=seed)]
     n_inl = len(ids)
     n_aff = 0
     if cfg.affine_check_k:
