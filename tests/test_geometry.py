@@ -89,3 +89,26 @@ def test_ransac_inliers_finds_the_outliers_and_refuses_too_few():
     assert g.ransac_inliers(xy0, xy1, "fundamental", 1.0, seed=3)[10:].all()
     assert not g.ransac_inliers(xy0[:7], xy1[:7], "fundamental").any()
     assert not g.ransac_inliers(xy0[:3], xy1[:3], "homography").any()
+
+
+def test_rotation_conversions_keep_their_conventions():
+    """Quaternions are (x, y, z, w) everywhere they are read or written (scipy's order; Unity and the
+    ddl layout use it too): a quarter turn about z, and round trips matrix -> quaternion -> matrix."""
+    from endomix.labels.readers.common import quat_xyzw_to_matrix
+    from endomix.labels.sfm.ddl import quaternion_xyzw
+    from endomix.simulate.trajectory import rotvec_to_matrix
+
+    quarter_z = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    h = np.sqrt(0.5)
+    np.testing.assert_allclose(quat_xyzw_to_matrix(np.array([[0.0, 0.0, h, h]]))[0], quarter_z, atol=1e-15)
+    np.testing.assert_allclose(quat_xyzw_to_matrix(np.array([[0.0, 0.0, 3 * h, 3 * h]]))[0], quarter_z, atol=1e-15)
+    np.testing.assert_allclose(rotvec_to_matrix(np.array([[0.0, 0.0, np.pi / 2]]))[0], quarter_z, atol=1e-15)
+    np.testing.assert_allclose(quaternion_xyzw(quarter_z), [0.0, 0.0, h, h], atol=1e-15)
+    rng = np.random.default_rng(0)
+    R = rotvec_to_matrix(rng.normal(0, 1.5, (50, 3)))
+    q = np.stack([quaternion_xyzw(r) for r in R])
+    assert (q[:, 3] >= 0).all()
+    np.testing.assert_allclose(quat_xyzw_to_matrix(q), R, atol=1e-12)
+    np.testing.assert_allclose(quat_xyzw_to_matrix(-q), R, atol=1e-12)  # q and -q: the same rotation
+    # a quaternion without a direction gives NaN (the readers' pose check then refuses the pose)
+    assert np.isnan(quat_xyzw_to_matrix(np.zeros((1, 4)))).all()

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from endomix.simulate.scene import TWO_PI, Lumen
 
@@ -39,17 +40,8 @@ def _smooth(
 
 
 def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
-    """Rodrigues: (N,3) rotation vectors (radians) to (N,3,3) matrices."""
-    theta = np.linalg.norm(w, axis=1)
-    safe = np.where(theta < 1e-12, 1.0, theta)
-    k = w / safe[:, None]
-    Kx = np.zeros((len(w), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2] = -k[:, 2], k[:, 1]
-    Kx[:, 1, 0], Kx[:, 1, 2] = k[:, 2], -k[:, 0]
-    Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 1], k[:, 0]
-    s = np.sin(theta)[:, None, None]
-    c = np.cos(theta)[:, None, None]
-    return np.eye(3)[None] + s * Kx + (1.0 - c) * (Kx @ Kx)
+    """(N,3) rotation vectors (radians) to (N,3,3) matrices (Rodrigues, by scipy)."""
+    return Rotation.from_rotvec(np.asarray(w, np.float64).reshape(-1, 3)).as_matrix()
 
 
 def _angles_to_first(R: np.ndarray) -> np.ndarray:

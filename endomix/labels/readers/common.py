@@ -16,6 +16,7 @@ from typing import Protocol
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from endomix.errors import InputError
 from endomix.imagefiles import imread
@@ -217,20 +218,14 @@ def read_matrix_txt(path: Path, what: str = "intrinsics") -> np.ndarray:
 
 
 def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(N,4) quaternions (x, y, z, w) to (N,3,3) rotation matrices (normalised first)."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((len(q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    """(N,4) quaternions (x, y, z, w: scipy's order) to (N,3,3) rotation matrices, normalised first;
+    NaN where a quaternion has no direction (zero or not finite), so the pose check refuses it."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    norm = np.linalg.norm(q, axis=1)
+    ok = np.isfinite(norm) & (norm > 0)
+    R = np.full((len(q), 3, 3), np.nan)
+    if ok.any():
+        R[ok] = Rotation.from_quat(q[ok]).as_matrix()
     return R
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from endomix.errors import InputError
 from endomix.geometry import invert_pose, scale_intrinsics, scale_points
@@ -201,15 +202,6 @@ def _numbers(path: Path, kind: type = float) -> list:
         raise InputError(f"{path}: cannot read it as a list of numbers") from None
 
 
-def _quat_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
-    """Rotation of a unit quaternion."""
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def read_motion_yaml(path: Path) -> np.ndarray:
     """(N,4,4) camera-to-world poses of a motion.yaml, in ``poses[i]`` order."""
     poses: dict[int, dict[str, dict[str, float]]] = {}
@@ -236,7 +228,7 @@ def read_motion_yaml(path: Path) -> np.ndarray:
             if not np.isfinite(n) or abs(n - 1.0) > 1e-2:
                 raise InputError(f"{path}: poses[{i}] has an orientation of norm {n:g}, not a unit quaternion "
                                  "(not a rotation); the model's poses are degenerate")
-            out[i, :3, :3] = _quat_matrix(*(qv / n))
+            out[i, :3, :3] = Rotation.from_quat(qv / n).as_matrix()  # x, y, z, w: scipy's order too
             out[i, :3, 3] = [pos["x"], pos["y"], pos["z"]]
         except KeyError:
             raise InputError(f"{path}: poses[{i}] lacks a position x y z or an orientation x y z w") from None
