@@ -153,9 +153,10 @@ def _first_line(exc: BaseException) -> str:
 
 
 def load_torch_file(path: str | os.PathLike, what: str = "weights file", safe_globals: list[Any] | None = None,
-                    code_advice: str = "get the file again from its source") -> Any:
-    """``torch.load(path, weights_only=True)`` on the CPU: never runs pickled code, and a file that is not
-    readable weights (empty, random bytes, text, a pickle of code) raises one line, :class:`InputError`.
+                    code_advice: str = "get the file again from its source", map_location: Any = "cpu") -> Any:
+    """``torch.load(path, weights_only=True)`` (on the CPU unless ``map_location`` says otherwise): the one
+    low-level loader of torch files. It never runs pickled code, and a file that is not readable weights
+    (empty, random bytes, text, a pickle of code) raises one line, :class:`InputError`.
 
     ``safe_globals`` are extra constructors to allow; ``code_advice`` is what to do about a file that
     needs pickled code (which is refused, never run).
@@ -173,7 +174,7 @@ def load_torch_file(path: str | os.PathLike, what: str = "weights file", safe_gl
                          "file")
     try:
         with torch.serialization.safe_globals(list(safe_globals or [])):
-            return torch.load(p, map_location="cpu", weights_only=True)
+            return torch.load(p, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
         found = re.search(r"GLOBAL ([\w.]+)", str(exc))
         if found:

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 
 from endomix.errors import InputError
+from endomix.weights import load_torch_file
 
 CHECKPOINT_FORMAT = 1
 
@@ -35,18 +36,13 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint with ``weights_only=True``; a clear error for missing or foreign files."""
+    """Read a checkpoint with :func:`endomix.weights.load_torch_file` (``weights_only``); a clear error
+    for missing or foreign files."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"checkpoint {path} not found; pass a run folder holding last.pt or a .pt file")
-    if path.stat().st_size == 0:
-        raise InputError(f"checkpoint {path} is empty (0 bytes: an interrupted copy or download?); pass the "
-                         "complete file")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is a user error here
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise InputError(f"cannot read checkpoint {path}: {first}") from None
+    state = load_torch_file(path, "checkpoint", code_advice="pass a checkpoint written by `endomix train` or "
+                            "`endomix import-weights`", map_location=map_location)
     if not isinstance(state, dict) or "model" not in state:
         raise InputError(f"{path} is not an EndoMatcher training checkpoint (no 'model' entry)")
     if int(state.get("format", 0)) > CHECKPOINT_FORMAT:

@@ -215,6 +215,13 @@ def test_bad_checkpoints_and_outputs_are_one_line_errors(tmp_path, bladder_frame
     (tmp_path / "empty.pt").write_bytes(b"")
     with pytest.raises(InputError, match="is empty"):
         load_checkpoint(tmp_path / "empty.pt")
+    # the one weights_only loader (endomix.weights.load_torch_file) reads checkpoints too
+    (tmp_path / "noise.pt").write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    with pytest.raises(InputError, match=r"^checkpoint .*noise.pt is not a PyTorch weights file"):
+        load_checkpoint(tmp_path / "noise.pt")
+    torch.save({"model": InputError("pickled")}, tmp_path / "code.pt")
+    with pytest.raises(InputError, match=r"needs pickled code \(endomix.errors.InputError\).*`endomix train`"):
+        load_checkpoint(tmp_path / "code.pt")
     r = runner.invoke(app, ["match", a, b, "--checkpoint", str(tmp_path / "empty.pt")])
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and "is empty (0 bytes" in r.output
     # Tiny weights stored with the base model's config: say what does not fit and what they look like.
