@@ -61,8 +61,7 @@ def hom_sets(tmp_path_factory, bladder_frames) -> dict[str, Path]:
 @pytest.fixture(scope="session")
 def trained_ckpt(tmp_path_factory, hom_sets) -> Path:
     """The tiny model trained for 80 steps on the training homography pairs (matcher.train's API)."""
-    from matcher.data import DataConfig
-    from matcher.train import ModelSection, RunOptions, StageConfig, TrainConfig, train
+    from matcher.train import DataConfig, ModelSection, RunOptions, StageConfig, TrainConfig, train
 
     cfg = TrainConfig(
         stages=(StageConfig(name="syn", epochs=10, label_types=("synthetic",), batch_size=4, lr=1e-3,

@@ -13,7 +13,7 @@ from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET, ClipRecord
 from endomix.shards.reader import ShardDataset
 from endomix.shards.verify import _check_clip, verify_dataset
-from matcher.data import DataConfig, PairDataset, quality_keep
+from matcher.train.dataset import DataConfig, PairDataset, quality_keep
 
 
 def _pose(centre: np.ndarray) -> np.ndarray:

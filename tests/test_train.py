@@ -20,7 +20,6 @@ from endomix.errors import InputError
 from endomix.labels.synthetic import SyntheticConfig, build_synthetic
 from endomix.shards import ShardDataset
 from matcher.checkpoint import load_checkpoint
-from matcher.data import PairDataset
 from matcher.loss import LossConfig, rmsr_loss
 from matcher.metrics import PCKAccumulator, pck, point_errors, predict_targets
 from matcher.mgda import mgda_weights
@@ -28,6 +27,7 @@ from matcher.model import PRESETS, build_model
 from matcher.train import (
     DistContext,
     MGDAState,
+    PairDataset,
     RunOptions,
     StageConfig,
     StepContext,

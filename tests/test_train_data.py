@@ -20,19 +20,17 @@ from endomix.labels.synthetic import SyntheticConfig, build_synthetic
 from endomix.shards import ShardDataset
 from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import ClipRecord
-from matcher.data import (
+from matcher.train.augment import (
     AugmentConfig,
-    DomainBalancedBatchSampler,
-    PairDataset,
-    ShardedSequentialSampler,
     apply_elastic,
     apply_warp,
     elastic_field,
     invert_backward_map,
     photometric,
     random_similarity,
-    split_by_source,
 )
+from matcher.train.dataset import PairDataset, split_by_source
+from matcher.train.samplers import DomainBalancedBatchSampler, ShardedSequentialSampler
 
 NO_AUG = AugmentConfig(p_brightness=0, p_contrast=0, p_motion_blur=0, p_noise=0, p_elastic=0)
 

@@ -4,12 +4,15 @@ The recipe is a TOML file (:class:`TrainConfig`): ``[model]``, ``[data]``, ``[lo
 ``[[stages]]``, each with its own label types or domains, epochs, batch size, learning rate and
 schedule, backbone freezing and MGDA settings. ``pipelines/train_paper.toml`` is the paper's.
 
-Modules, in the order data flows through them: ``config`` (the recipe, :class:`RunOptions`);
-``distributed`` (device and process set-up, rank agreement); ``data`` (stage data: split by source
-sequence, balanced sampler, loaders); ``optim`` (optimiser and schedule); ``step`` (:class:`MGDAState`
-and :func:`train_step`, one optimiser step with or without MGDA); ``validation`` (:func:`validate`, PCK per domain);
-``loop`` (checkpoint state, :class:`Trainer` with the stage and epoch loops, resume and logging,
-and :func:`train`). This package re-exports their public names.
+Modules, in the order data flows through them: ``augment`` (resize, warps and photometric jitter of
+a pair); ``dataset`` (:class:`DataConfig`, :class:`PairDataset`: a shard pair as training tensors, the
+split by source sequence); ``samplers`` (the domain-balanced batch sampler, validation batches);
+``config`` (the recipe, :class:`RunOptions`); ``distributed`` (device and process set-up, rank
+agreement); ``data`` (stage data: split, balanced sampler and loaders of one stage); ``optim``
+(optimiser and schedule); ``step`` (:class:`MGDAState` and :func:`train_step`, one optimiser step
+with or without MGDA); ``validation`` (:func:`validate`, PCK per domain); ``loop`` (checkpoint state,
+:class:`Trainer` with the stage and epoch loops, resume and logging, and :func:`train`). This package
+re-exports their public names.
 
 MGDA (see docs/training.md): every domain in a (global) batch is a task. Per-task losses are the
 means of the kept per-point losses of each domain; per-task gradients are taken over every trainable
@@ -29,6 +32,7 @@ from ``last.pt`` continues exactly as if it had never stopped.
 
 
 from matcher.checkpoint import load_model_from_checkpoint
+from matcher.train.augment import AugmentConfig
 from matcher.train.config import (
     SELECT_METRIC,
     ModelSection,
@@ -40,6 +44,7 @@ from matcher.train.config import (
     model_config,
 )
 from matcher.train.data import StageData, build_stage_data
+from matcher.train.dataset import DataConfig, PairDataset, split_by_source
 from matcher.train.distributed import (
     DistContext,
     all_reduce_sum,
@@ -51,16 +56,22 @@ from matcher.train.distributed import (
 )
 from matcher.train.loop import Progress, Trainer, TrainResult, train, training_state
 from matcher.train.optim import build_optimizer, build_scheduler, lr_factor, set_backbone_frozen, trainable_parameters
+from matcher.train.samplers import DomainBalancedBatchSampler, ShardedSequentialSampler
 from matcher.train.step import MGDAState, StepContext, StepResult, train_step
 from matcher.train.validation import validate
 
 __all__ = [
+    "AugmentConfig",
+    "DataConfig",
     "DistContext",
+    "DomainBalancedBatchSampler",
     "MGDAState",
     "ModelSection",
+    "PairDataset",
     "Progress",
     "RunOptions",
     "SELECT_METRIC",
+    "ShardedSequentialSampler",
     "StageConfig",
     "StageData",
     "StepContext",
@@ -76,6 +87,7 @@ __all__ = [
     "config_json",
     "init_distributed",
     "shutdown_distributed",
+    "split_by_source",
     "load_model_from_checkpoint",
     "load_train_config",
     "lr_factor",

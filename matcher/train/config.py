@@ -13,9 +13,9 @@ from typing import Any, Literal
 
 from endomix.config import load_config, to_dict
 from endomix.errors import InputError
-from matcher.data import DataConfig
 from matcher.loss import LossConfig
 from matcher.model import PRESETS, ModelConfig, get_config
+from matcher.train.dataset import DataConfig
 
 SELECT_METRIC = "pck@10"
 

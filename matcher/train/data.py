@@ -16,14 +16,10 @@ from torch.utils.data import DataLoader
 
 from endomix.errors import InputError
 from endomix.shards import ShardDataset
-from matcher.data import (
-    DomainBalancedBatchSampler,
-    PairDataset,
-    ShardedSequentialSampler,
-    split_by_source,
-)
 from matcher.train.config import StageConfig, TrainConfig
+from matcher.train.dataset import PairDataset, split_by_source
 from matcher.train.distributed import DistContext
+from matcher.train.samplers import DomainBalancedBatchSampler, ShardedSequentialSampler
 
 log = logging.getLogger(__name__)
 

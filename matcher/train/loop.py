@@ -29,13 +29,13 @@ from matcher.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from matcher.data import _torch_seed
 from matcher.loss import LossConfig
 from matcher.model import build_model, config_dict, count_parameters
 from matcher.train.config import SELECT_METRIC, RunOptions, StageConfig, TrainConfig, config_json, model_config
 from matcher.train.data import StageData, build_stage_data
 from matcher.train.distributed import DistContext, check_ranks_agree, init_distributed, shutdown_distributed
 from matcher.train.optim import build_optimizer, build_scheduler, set_backbone_frozen
+from matcher.train.samplers import torch_seed
 from matcher.train.step import MGDAState, NonFiniteError, StepContext, StepResult, train_step
 from matcher.train.validation import validate
 
@@ -297,7 +297,7 @@ class Trainer:
         )
         for batch in bar:
             step_in_stage = p.epoch * data.steps_per_epoch + p.batch
-            torch.manual_seed(_torch_seed(self.cfg.seed, p.global_step, self.dist.rank))
+            torch.manual_seed(torch_seed(self.cfg.seed, p.global_step, self.dist.rank))
             try:
                 res = train_step(sc.ctx, batch, sc.mgda, step_in_stage)
             except NonFiniteError as exc:
