@@ -144,3 +144,15 @@ def test_build_sfm_model_file_names():
     with pytest.raises(InputError, match="use it with --matcher endomatcher"):
         model_file("loftr", "best.pt", None)
     assert model_file("endomatcher", None, "old.pt") == "old.pt"  # deprecated spelling still works
+
+
+def test_demo_steps_are_commands_and_their_recipe_exists(tmp_path):
+    """The demo (endomix/cli/demo.py) runs registered commands, and its training recipe is found from
+    where the module lives."""
+    from endomix.cli.demo import demo_steps
+
+    steps = demo_steps(tmp_path, quick=True)
+    names = [s.argv[0] for s in steps]
+    assert names == [s.name for s in steps] and set(names) <= set(COMMANDS)
+    recipe = next(s.argv[s.argv.index("--config") + 1] for s in steps if s.name == "train")
+    assert recipe.endswith("pipelines/train_demo.toml") and os.path.isfile(recipe)
