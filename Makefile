@@ -28,7 +28,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 bench: $(STAMP)
-	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+	for b in benchmarks/speed/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean-demo:
 	rm -rf demo_out

@@ -300,7 +300,7 @@ def test_given_mask_bounds_the_labels_and_is_stored(tmp_path):
 def test_principal_point_convention_against_image_content(sim24, shared_data):
     import sys
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks" / "checks"))
     from check_principal_point import zncc_agreement as _zncc_agreement
 
     # The check itself: on the simulator (principal point (W - 1) / 2 = 79.5, integer pixel centres,

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize("script", ["gpu_train.py", "gpu_match.py", "gpu_sfm.py"])
 def test_gpu_script_exits_with_one_line_without_cuda(script):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / script)], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "gpu" / script)], capture_output=True, text=True,
                        env=env, timeout=120)
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
@@ -26,7 +26,7 @@ def test_gpu_script_exits_with_one_line_without_cuda(script):
 
 
 def test_bench_match_knows_the_gpu_configs():
-    sys.path.insert(0, str(REPO / "benchmarks"))
+    sys.path[:0] = [str(REPO / "benchmarks" / "speed"), str(REPO / "benchmarks" / "gpu")]
     from bench_match import CONFIGS
     from gpu_match import DEFAULT_CONFIGS
 

@@ -18,7 +18,7 @@ Conventions (checked by reprojecting depth between frames, ../shared/data/README
   i.e. fx = fy = 227.60416, cx = cy = 237.5 for the 475x475 images; no distortion. Taken as given
   in our integer-centre convention: 237.5 is not the pixel-corner centre to be moved to 237.0, since
   the images agree better with 237.5 than with 237.0 (warped through depth and poses; the peak is
-  near 238.2; ``benchmarks/check_principal_point.py``, docs/depth.md).
+  near 238.2; ``benchmarks/checks/check_principal_point.py``, docs/depth.md).
 - depth is z-depth in cm; 0 (and the saturated 65535) is invalid.
 - poses are camera-to-world in Unity's left-handed frame: P' = F P F, F = diag(1,-1,1,1), then
   cam_from_world = inv(P').

@@ -11,7 +11,7 @@ clip p95 of the default labelling at that size or any smaller one (residuals do 
     endomix clip cal/colon31/sim/video.mp4 --out cal/colon31/clips --seconds 40 --keep-tail
     endomix build-sfm cal/colon31/clips --out cal/colon31/sfm_default --matcher sift --max-gap 20
     (the 256 and 384 px sets: --frames 60 --size 256 and --frames 40 --size 384, clip --size N)
-    python benchmarks/self_audit_calibration.py cal --plot docs/img/self_audit_calibration.png
+    python benchmarks/checks/self_audit_calibration.py cal --plot docs/img/self_audit_calibration.png
 """
 
 from __future__ import annotations

@@ -2,11 +2,11 @@
 # The one short GPU run (about 3-5 minutes on an H100): the base preset's train step (batch 16, bf16,
 # plain and MGDA), matches per second of EndoMatcher against LoFTR and DISK + LightGlue at 384 px, and
 # build-sfm of a 150-frame 384 px clip with stage seconds (SIFT and ALIKED+LightGlue seeds).
-# Prepare .gpu/ here first (benchmarks/gpu_prepare.sh), carry it, and run from the repo root:
-#     bash benchmarks/gpu_all.sh            # results in $OUT (or ./gpu_results) as JSON and logs
+# Prepare .gpu/ here first (benchmarks/gpu/gpu_prepare.sh), carry it, and run from the repo root:
+#     bash benchmarks/gpu/gpu_all.sh            # results in $OUT (or ./gpu_results) as JSON and logs
 # Without CUDA each script prints one line and exits with status 2; this script then exits 2 too.
 set -uo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 RES=${OUT:-gpu_results}
 mkdir -p "$RES"
 export PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
@@ -18,11 +18,11 @@ fi
 python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(),
       torch.cuda.get_device_name(0) if torch.cuda.is_available() else '')" | tee "$RES/env.txt"
 rc=0
-timeout 240 python3 benchmarks/gpu_train.py --steps 10 > "$RES/gpu_train.log" 2>&1 || rc=$?
+timeout 240 python3 benchmarks/gpu/gpu_train.py --steps 10 > "$RES/gpu_train.log" 2>&1 || rc=$?
 tail -n 3 "$RES/gpu_train.log"
-timeout 300 python3 benchmarks/gpu_match.py --pairs 20 --json > "$RES/gpu_match.json" 2> "$RES/gpu_match.log" || rc=$?
+timeout 300 python3 benchmarks/gpu/gpu_match.py --pairs 20 --json > "$RES/gpu_match.json" 2> "$RES/gpu_match.log" || rc=$?
 tail -n 3 "$RES/gpu_match.log"
 # build-sfm with the SIFT and ALIKED+LightGlue seeds, seconds per stage (issue 17; needs pycolmap)
-timeout 420 python3 benchmarks/gpu_sfm.py > "$RES/gpu_sfm.json" 2> "$RES/gpu_sfm.log" || rc=$?
+timeout 420 python3 benchmarks/gpu/gpu_sfm.py > "$RES/gpu_sfm.json" 2> "$RES/gpu_sfm.log" || rc=$?
 tail -n 3 "$RES/gpu_sfm.log"; cat "$RES/gpu_sfm.json"
 exit $rc

@@ -6,7 +6,7 @@ behind the camera), unproject(project) round trips of models the old code lacked
 included), and label_model on the bladder clip (11 frames at 192 px, SIFT) with four distortion
 settings. Run from the repo root (needs git and ../shared/data):
 
-    PYTHONPATH=$PWD python benchmarks/check_colmap_projection.py
+    PYTHONPATH=$PWD python benchmarks/checks/check_colmap_projection.py
 
 Results in docs/sfm.md ("Stored coordinates").
 """

@@ -13,7 +13,8 @@ stage: resized, augmented, sampled):
    pairs of ``--probe-data`` whose labels moved more than 10 px, the share of predicted matches
    (heatmap argmax) within 3 px of the *source* position, next to the share within 3 px of the label.
 
-    PYTHONPATH=$PWD .venv/bin/python benchmarks/diagnose_training_pairs.py --config pipelines/experiment_b.toml \\
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/diagnostics/diagnose_training_pairs.py \\
+        --config pipelines/experiment_b.toml \\
         --data D1 --data D2 ... [--probe-data HELDOUT --checkpoint init --checkpoint runs/b/stage-mix.pt] [--json]
 """
 

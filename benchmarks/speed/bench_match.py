@@ -10,8 +10,8 @@ cycle check; LoFTR one direction. Printed: seconds per pair, pairs/s, matches pe
 FPS per 1K matches (pairs/s x matches/1000), peak RSS and its growth during matching, and the
 ratios EndoMatcher / LoFTR.
 
-    .venv/bin/python benchmarks/bench_match.py --pairs 2
-    .venv/bin/python benchmarks/bench_match.py --configs tiny-dense,loftr --pairs 5 --threads 2
+    .venv/bin/python benchmarks/speed/bench_match.py --pairs 2
+    .venv/bin/python benchmarks/speed/bench_match.py --configs tiny-dense,loftr --pairs 5 --threads 2
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = REPO.parent / "shared" / "data" / "bladder-cystoscopy"
 CONFIGS = ("tiny-dense", "tiny-coarse-to-fine", "base-dense", "base-coarse-to-fine", "loftr", "disk-lightglue",
            "aliked-lightglue")

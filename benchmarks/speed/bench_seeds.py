@@ -12,9 +12,9 @@ truth) and ``simcol3d`` (the 10-frame SimCol3D sample, depth and poses as ground
 ``../shared/data``. Results are appended to ``--json`` after every row, so a run stopped early
 keeps what it measured; ``--table FILE.json`` prints the markdown table of an earlier run.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_seeds.py --work /tmp/seeds --json seeds.json
-    python benchmarks/bench_seeds.py --datasets bladder,simcol3d --matchers sift,aliked-lightglue
-    python benchmarks/bench_seeds.py --table seeds.json
+    OMP_NUM_THREADS=1 python benchmarks/speed/bench_seeds.py --work /tmp/seeds --json seeds.json
+    python benchmarks/speed/bench_seeds.py --datasets bladder,simcol3d --matchers sift,aliked-lightglue
+    python benchmarks/speed/bench_seeds.py --table seeds.json
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 SHARED = REPO.parent / "shared" / "data"
 BUCKETS = ((1, 5), (6, 10), (11, 20))

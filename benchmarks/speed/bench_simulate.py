@@ -1,6 +1,6 @@
 """Time ``endomix simulate`` on a full clip (default 150 frames at 384 x 384, colon).
 
-Usage: .venv/bin/python benchmarks/bench_simulate.py [--frames 150] [--size 384] [--scene colon]
+Usage: .venv/bin/python benchmarks/speed/bench_simulate.py [--frames 150] [--size 384] [--scene colon]
        [--threads N]
 Prints build and total seconds, frames/s and the process's CPU time (a check on shared
 machines). Target: 150 x 384 in under 60 s on 2 CPU cores.

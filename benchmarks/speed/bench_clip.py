@@ -11,7 +11,7 @@ the tail kept. Two measurements per output size (``--sizes``, default 384 and th
   resize, PNG encoding and file writes. Stage seconds are the median of ``--repeats`` runs; per
   second rates count output frames for the write stage and source frames for decode and resize.
 
-Run: .venv/bin/python benchmarks/bench_clip.py [--sizes 384,none] [--repeats 3] [--json out.json]
+Run: .venv/bin/python benchmarks/speed/bench_clip.py [--sizes 384,none] [--repeats 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 

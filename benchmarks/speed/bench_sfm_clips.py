@@ -17,7 +17,7 @@ with ``pipe2`` the matching there is the cache read, the matching itself ran in 
 and the shards' SHA-256 (every configuration must write the same bytes). On a shared machine
 compare rows of one run only; the load average is printed at the start and end.
 
-Run: .venv/bin/python benchmarks/bench_sfm_clips.py [--clips 4] [--frames 60] [--size 256]
+Run: .venv/bin/python benchmarks/speed/bench_sfm_clips.py [--clips 4] [--frames 60] [--size 256]
      [--configs w1,w2,pipe2,ray2] [--work DIR] [--json out.json]
 """
 
@@ -32,7 +32,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 

@@ -11,8 +11,8 @@ matching, mapping, refinement, completion, labelling), registered frames, labels
 ``--checkout DIR`` runs the build from another checkout of EndoMix (its own package first on the
 path, this machine's interpreter), so that a before/after pair comes from one run on one machine:
 
-    python benchmarks/bench_build_sfm.py --scenes colon:5 --recipes default,fast
-    python benchmarks/bench_build_sfm.py --scenes colon:5 --checkout /work/base --label before
+    python benchmarks/speed/bench_build_sfm.py --scenes colon:5 --recipes default,fast
+    python benchmarks/speed/bench_build_sfm.py --scenes colon:5 --checkout /work/base --label before
 
 ``--recipes``: ``default`` (no flags), ``fast`` (``pipelines/sfm_fast.toml``) or any recipe path.
 On a shared machine compare rows of one run only; the load average is printed with each row.
@@ -29,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STAGES = ("load", "matching", "mapping", "refinement", "completion", "labelling")
 STAGE_LINE = re.compile(r": load ([\d.]+) s, matching ([\d.]+) s, mapping ([\d.]+) s, "
                         r"(?:refinement ([\d.]+) s, completion ([\d.]+) s, )?labelling ([\d.]+) s")

@@ -5,8 +5,8 @@ two-domain MGDA step (``matcher.train.train_step``: forward, RMSR loss, backward
 step adds one per-task backward and the min-norm solve). Random inputs, 10 points per pair, no
 data loading. Exits with a message (code 2) on a machine without CUDA.
 
-    python benchmarks/gpu_train.py                      # base, batch 16, bf16, 10 timed steps
-    python benchmarks/gpu_train.py --batch 8 --no-bf16 --steps 20
+    python benchmarks/gpu/gpu_train.py                      # base, batch 16, bf16, 10 timed steps
+    python benchmarks/gpu/gpu_train.py --batch 8 --no-bf16 --steps 20
 """
 
 from __future__ import annotations
@@ -24,9 +24,8 @@ def bench(preset: str, batch: int, size: int, bf16: bool, mgda: bool, steps: int
     from matcher.model import count_parameters
     from matcher.train import MGDAState, train_step
 
-    # The model, step context and random batch are bench_train.py's (this script's folder is on
-    # sys.path when it runs as a script; the insert also covers importing it from elsewhere).
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    # The model, step context and random batch are bench_train.py's (benchmarks/speed/).
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "speed"))
     from bench_train import make_step
 
     dev = torch.device("cuda", 0)

@@ -2,10 +2,10 @@
 ALIKED+LightGlue, seconds per stage (the seed matching and the track refinement / completion
 alignment run on CUDA there; mapping and bundle adjustment stay on the CPU).
 
-    python benchmarks/gpu_sfm.py [--frames 150] [--size 384] [--work /tmp/gpu_sfm]   # JSON rows on stdout
+    python benchmarks/gpu/gpu_sfm.py [--frames 150] [--size 384] [--work /tmp/gpu_sfm]   # JSON rows on stdout
 
 Without CUDA it prints one line and exits with status 2. Needs pycolmap on the machine
-(benchmarks/gpu_prepare.sh fetches its wheel into .gpu/whl).
+(benchmarks/gpu/gpu_prepare.sh fetches its wheel into .gpu/whl).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STAGE_LINE = re.compile(r": load ([\d.]+) s, matching ([\d.]+) s, mapping ([\d.]+) s, "
                         r"(?:refinement ([\d.]+) s, completion ([\d.]+) s, )?labelling ([\d.]+) s")
 STAGES = ("load", "matching", "mapping", "refinement", "completion", "labelling")
@@ -44,7 +44,7 @@ def main() -> None:
     import torch
 
     if not torch.cuda.is_available():
-        print("gpu_sfm.py: no CUDA GPU on this machine; run it on the GPU machine (benchmarks/gpu_all.sh)",
+        print("gpu_sfm.py: no CUDA GPU on this machine; run it on the GPU machine (benchmarks/gpu/gpu_all.sh)",
               file=sys.stderr)
         raise SystemExit(2)
     work = Path(args.work)

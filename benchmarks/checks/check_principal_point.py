@@ -8,8 +8,8 @@ pixel centres, so the peak is the principal point in our convention (docs/conven
 simulator (exact depth and poses) it recovers (W - 1) / 2 to 0.02 px; docs/depth.md has the SimCol3D
 figures. Run from the repo root:
 
-    PYTHONPATH=$PWD python benchmarks/check_principal_point.py ../shared/data/simcol3d-colon --format simcol3d
-    PYTHONPATH=$PWD python benchmarks/check_principal_point.py SIM --format generic   # endomix simulate output
+    PYTHONPATH=$PWD python benchmarks/checks/check_principal_point.py ../shared/data/simcol3d-colon --format simcol3d
+    PYTHONPATH=$PWD python benchmarks/checks/check_principal_point.py SIM --format generic   # endomix simulate output
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Agreement of two label sets of the same frames, e.g. labels from a reference reconstruction
 (`build-sfm --from-model`) against labels from our own `build-sfm`.
 
-    python benchmarks/compare_label_sets.py DATASET_A DATASET_B [--k 8] [--json]
+    python benchmarks/checks/compare_label_sets.py DATASET_A DATASET_B [--k 8] [--json]
 
 Clips are matched by their source (frame numbers where both have them, else source frame indices)
 and pairs by their two source frames. For every label (x_s, x_t) of A in a pair that B labels too,
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from endomix.geometry import scale_points  # noqa: E402
 from endomix.report.audit import GAP_BINS, clip_meta, iter_clips, local_affine_transfer  # noqa: E402

@@ -5,8 +5,8 @@ A step is the real ``matcher.train.train_step``: forward of both images, RMSR lo
 AdamW; ``--mgda`` adds the two-domain MGDA step (one forward, two per-task backward passes, the
 min-norm solve). Inputs are random images with 10 labelled points per pair (no data loading).
 
-    .venv/bin/python benchmarks/bench_train.py    # tiny b16 @256, tiny b16 @256 + MGDA, base b2 @384
-    .venv/bin/python benchmarks/bench_train.py --only tiny --size 128 --batch 4
+    .venv/bin/python benchmarks/speed/bench_train.py    # tiny b16 @256, tiny b16 @256 + MGDA, base b2 @384
+    .venv/bin/python benchmarks/speed/bench_train.py --only tiny --size 128 --batch 4
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CASES = [("tiny", 16, 256, False), ("tiny", 16, 256, True), ("base", 2, 384, False)]
 
 

@@ -6,7 +6,7 @@ other scorable points, for several ``max_edge`` values. Prints the share scorabl
 and p99 errors (px) per gap and edge.
 
     endomix simulate --out sim/bronchus9 --frames 60 --size 256 --scene bronchus --seed 9 --no-video
-    python benchmarks/label_field_accuracy.py sim/bronchus9
+    python benchmarks/checks/label_field_accuracy.py sim/bronchus9
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ worker (reading sources, cropping, producing, PNG/JPEG encoding, HDF5 writing, c
 one-off import of torch & co. by the manifest's version probe is done before timing). Target:
 at least 100 pairs/s per core for (1). Prints one line per figure.
 
-Run: .venv/bin/python benchmarks/bench_synthetic.py [--pairs 300]
+Run: .venv/bin/python benchmarks/speed/bench_synthetic.py [--pairs 300]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from endomix.labels.sources import collect_sources, load_source, square_crop_resize  # noqa: E402

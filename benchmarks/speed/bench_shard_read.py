@@ -10,7 +10,7 @@ frame, for the candidate decoders (PIL, OpenCV with and without its BGR->RGB pas
 frame or both frames of a pair per call, OpenCV's DCT half-size decode), each checked against the
 reader's pixels. Target: at least 500 pairs/s.
 
-Run: .venv/bin/python benchmarks/bench_shard_read.py [--reads 600] [--rounds 3] [--json out.json]
+Run: .venv/bin/python benchmarks/speed/bench_shard_read.py [--reads 600] [--rounds 3] [--json out.json]
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "benchmarks" / "speed"))
 
 from bench_synthetic import source_images  # noqa: E402
 

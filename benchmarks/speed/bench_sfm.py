@@ -7,8 +7,8 @@ LoFTR on 150 frames takes many minutes on a small CPU: ``--loftr-frames N`` matc
 N frames and extrapolates the matching time per pair to the full clip's pair count (said so in the
 output).
 
-    python benchmarks/bench_sfm.py                       # 150 frames, 384 px, sift and loftr
-    python benchmarks/bench_sfm.py --frames 40 --size 256 --matchers sift
+    python benchmarks/speed/bench_sfm.py                       # 150 frames, 384 px, sift and loftr
+    python benchmarks/speed/bench_sfm.py --frames 40 --size 256 --matchers sift
 
 ``--recipes before,after`` instead times whole ``reconstruct_clip`` runs (the builder's per-clip
 work: load, matching, mapping, labelling) of named SIFT recipes one after the other on the same
@@ -20,8 +20,8 @@ BA ratios, pairs labelled in one thread), ``after`` today's defaults. ``loadavg`
 On a shared machine compare rows of one run only. ``--clip``/``--sim`` reuse an existing clip
 (e.g. one cut by ``endomix clip`` from the simulator's video) instead of simulating one.
 
-    python benchmarks/bench_sfm.py --recipes before,after --clip clips384/video_c0000 --sim sim384
-    python benchmarks/bench_sfm.py --compare-matching 40 --clip clips384/video_c0000
+    python benchmarks/speed/bench_sfm.py --recipes before,after --clip clips384/video_c0000 --sim sim384
+    python benchmarks/speed/bench_sfm.py --compare-matching 40 --clip clips384/video_c0000
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def make_clip(sim_dir: Path, clip_dir: Path, frames: int, size: int, seed: int) -> None:

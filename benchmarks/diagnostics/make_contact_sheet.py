@@ -1,6 +1,6 @@
 """Render docs/img/simulator_contact_sheet.png: 8 frames of a colon clip and 4 of a bronchus clip.
 
-Usage: .venv/bin/python benchmarks/make_contact_sheet.py [--out docs/img/simulator_contact_sheet.png]
+Usage: .venv/bin/python benchmarks/diagnostics/make_contact_sheet.py [--out docs/img/simulator_contact_sheet.png]
 Frames are rendered in memory (no clip is written), 384 x 384, seed 0, shown at 256 x 256.
 """
 

@@ -8,7 +8,7 @@ simulator's exact ground truth with the audit's ``pair_errors`` (what ``endomix 
 does: the "before" rows equal that command's figures for the build). Prints a table by gap and
 writes ``--json``. No matching or mapping: minutes, not the build's quarter hour.
 
-    python benchmarks/refine_tracks_accuracy.py --model colon21/sfm/colmap/video_c0000 \\
+    python benchmarks/checks/refine_tracks_accuracy.py --model colon21/sfm/colmap/video_c0000 \\
         --clip colon21/clips/video_c0000 --sim colon21/sim --json colon21/refine.json
 """
 
