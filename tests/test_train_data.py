@@ -15,24 +15,22 @@ from torch.utils.data import DataLoader
 
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
-from endomix.geometry import bilinear_sample, scale_points
-from endomix.labels.synthetic import SyntheticConfig, apply_h, build_synthetic
+from endomix.geometry import bilinear_sample, project_h, scale_points
+from endomix.labels.synthetic import SyntheticConfig, build_synthetic
 from endomix.shards import ShardDataset
 from endomix.shards.builder import BuildSpec, build_dataset
 from endomix.shards.format import ClipRecord
-from matcher.data import (
+from matcher.train.augment import (
     AugmentConfig,
-    DomainBalancedBatchSampler,
-    PairDataset,
-    ShardedSequentialSampler,
     apply_elastic,
     apply_warp,
     elastic_field,
     invert_backward_map,
     photometric,
     random_similarity,
-    split_by_source,
 )
+from matcher.train.dataset import PairDataset, split_by_source
+from matcher.train.samplers import DomainBalancedBatchSampler, ShardedSequentialSampler
 
 NO_AUG = AugmentConfig(p_brightness=0, p_contrast=0, p_motion_blur=0, p_noise=0, p_elastic=0)
 
@@ -87,7 +85,7 @@ def test_items_are_resized_and_points_follow_the_homography(synth):
     # Back to the stored 160 px frame, through H, and down again: the labels are exact.
     s = 160 / 128
     ps = scale_points(item["pts_s"].numpy(), s, s)
-    pt = scale_points(apply_h(raw.homography, ps), 1 / s, 1 / s)
+    pt = scale_points(project_h(raw.homography, ps), 1 / s, 1 / s)
     np.testing.assert_allclose(pt, item["pts_t"].numpy(), atol=2e-3)
     # Every sampled point is inside both resized masks.
     for key_p, key_m in (("pts_s", "mask_s"), ("pts_t", "mask_t")):
@@ -170,9 +168,7 @@ def test_elastic_points_satisfy_the_backward_map():
     p = rng.uniform(5, 122, (500, 2))
     y, ok = invert_backward_map(U, p)
     assert ok.mean() > 0.98
-    from matcher.data import _bilinear_clamped
-
-    resid = np.linalg.norm(y + _bilinear_clamped(U.astype(np.float64), y) - p, axis=1)
+    resid = np.linalg.norm(y + bilinear_sample(U.astype(np.float64), y, outside="clamp") - p, axis=1)
     assert resid[ok].max() < 0.05
     # The image content moves with the points: a smooth image sampled at the new positions of the
     # warped image equals the original at the old positions.
