@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -25,6 +26,7 @@ from timm.layers.hybrid_embed import HybridEmbed
 from timm.models.resnetv2 import ResNetV2
 from timm.models.vision_transformer import VisionTransformer
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from endomix.errors import InputError
 
@@ -169,6 +171,16 @@ def get_config(preset: str | ModelConfig) -> ModelConfig:
     if preset not in PRESETS:
         raise InputError(f"unknown model preset '{preset}'; choose one of {', '.join(PRESETS)}")
     return PRESETS[preset]
+
+
+def _segment(owner: nn.Module, fn: Callable[..., Tensor], *args) -> Tensor:
+    """``fn(*args)``; under activation checkpointing when ``owner.checkpointing`` is on and a training
+    graph is being built: the segment's inner activations are dropped and recomputed in the backward
+    pass. Non-reentrant checkpointing restores the RNG and autocast state for the recomputation, so
+    the numbers are those of the plain forward."""
+    if owner.checkpointing and owner.training and torch.is_grad_enabled():
+        return checkpoint(fn, *args, use_reentrant=False)
+    return fn(*args)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -349,6 +361,7 @@ class Encoder(nn.Module):
         self.vit = _make_vit(cfg)
         self.first_dual = cfg.depth - cfg.n_dual
         self.cross = nn.ModuleList(_make_cross_block(cfg) for _ in range(cfg.n_dual))
+        self.checkpointing = False  # per ViT block (with its cross block); EndoMatcher.set_checkpointing
 
     @property
     def backbone(self) -> ResNetV2:
@@ -386,13 +399,17 @@ class Encoder(nn.Module):
         tok = self.vit.pos_drop(tok + self._pos_embed(grid, tok.dtype))
         tok = self.vit.norm_pre(tok)
         hooked = []
-        for i, blk in enumerate(self.vit.blocks):
-            tok = blk(tok)  # Eqs. 1-2: the unchanged timm block (self-attention + MLP)
-            if i >= self.first_dual:
-                tok = self.cross[i - self.first_dual](tok)  # Eqs. 3-4
+        for i in range(len(self.vit.blocks)):
+            tok = _segment(self, self._block, i, tok)
             if i in self.cfg.hook_blocks:
                 hooked.append(tok)
         return res4, res8, hooked, grid
+
+    def _block(self, i: int, tok: Tensor) -> Tensor:
+        tok = self.vit.blocks[i](tok)  # Eqs. 1-2: the unchanged timm block (self-attention + MLP)
+        if i >= self.first_dual:
+            tok = self.cross[i - self.first_dual](tok)  # Eqs. 3-4
+        return tok
 
 
 # ----------------------------------------------------------------------------------------------
@@ -431,6 +448,16 @@ class ResidualConvUnit(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+def _identity(x: Tensor) -> Tensor:
+    return x
+
+
+def _unit_descriptors(x: Tensor) -> Tensor:
+    """A descriptor map in float32, L2-normalised over its channels (outside any autocast)."""
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        return F.normalize(x.float(), dim=1)
 
 
 def _upsample(x: Tensor, size: tuple[int, int], align_corners: bool = False) -> Tensor:
@@ -496,6 +523,7 @@ class Decoder(nn.Module):
         self.out = nn.ModuleDict(
             {str(n): nn.Identity() if same else nn.Conv2d(fc, cfg.desc_dim, 1) for n in (2, 4, 8)}
         )
+        self.checkpointing = False  # per reassemble, fusion and output stage; EndoMatcher.set_checkpointing
 
     def forward(
         self,
@@ -504,23 +532,35 @@ class Decoder(nn.Module):
         hooked: list[Tensor],
         grid: tuple[int, int],
         image_hw: tuple[int, int],
-        full: bool = True,
+        scales: tuple[int, ...] = SCALES,
+        finish: Callable[[Tensor], Tensor] | None = None,
     ) -> dict[int, Tensor]:
+        """The maps of ``scales``, each passed through ``finish`` (EndoMatcher's L2 normalisation),
+        which runs inside the map's checkpoint segment so that its float32 copy is not kept."""
+        finish = finish or _identity
         h, w = image_hw
         l4 = self.rn4(res4)
         l8 = self.rn8(res8)
-        l16 = self.reassemble16(hooked[0], grid)
-        l32 = self.reassemble32(hooked[1], grid)
-        p16 = self.fuse32(l32, None, l16.shape[-2:])
-        p8 = self.fuse16(p16, l16, l8.shape[-2:])
-        p4 = self.fuse8(p8, l8, l4.shape[-2:])
-        p2 = self.fuse4(p4, l4, (h // 2, w // 2))
-        out = {8: self.out["8"](p8), 4: self.out["4"](p4), 2: self.out["2"](p2)}
-        if full and hasattr(self, "head"):
-            out[1] = self.head(p2, None, (h, w))
-        elif full:
-            out[1] = self.head_post(_upsample(self.head_pre(p2), (h, w), self.align_corners))
+        l16 = _segment(self, self.reassemble16, hooked[0], grid)
+        l32 = _segment(self, self.reassemble32, hooked[1], grid)
+        p16 = _segment(self, self.fuse32, l32, None, l16.shape[-2:])
+        p8 = _segment(self, self.fuse16, p16, l16, l8.shape[-2:])
+        p4 = _segment(self, self.fuse8, p8, l8, l4.shape[-2:])
+        p2 = _segment(self, self.fuse4, p4, l4, (h // 2, w // 2))
+        fused = {8: p8, 4: p4, 2: p2}
+        out = {n: _segment(self, self._coarse, n, fused[n], finish) for n in (8, 4, 2) if n in scales}
+        if 1 in scales:
+            # The full-resolution head: its activations dominate training memory.
+            out[1] = _segment(self, self._full, p2, (h, w), finish)
         return out
+
+    def _coarse(self, n: int, p: Tensor, finish: Callable[[Tensor], Tensor]) -> Tensor:
+        return finish(self.out[str(n)](p))
+
+    def _full(self, p2: Tensor, hw: tuple[int, int], finish: Callable[[Tensor], Tensor]) -> Tensor:
+        if hasattr(self, "head"):
+            return finish(self.head(p2, None, hw))
+        return finish(self.head_post(_upsample(self.head_pre(p2), hw, self.align_corners)))
 
     def unused_parameters(self) -> list[nn.Parameter]:
         """Skip units of blocks fed by one input (built only with ``fusion_skip_units = "all"``)."""
@@ -607,10 +647,21 @@ class EndoMatcher(nn.Module):
         with ctx:
             x = (torch.cat([img_s, img_t], dim=0).float() - self.mean) / self.std
             res4, res8, hooked, grid = self.encoder(x)
-            maps = self.decoder(res4, res8, hooked, grid, (h, w), full=1 in scales)
-        with torch.autocast(device_type=img_s.device.type, enabled=False):
-            out = {n: F.normalize(maps[n].float(), dim=1) for n in sorted(scales)}
+            maps = self.decoder(res4, res8, hooked, grid, (h, w), scales=scales, finish=_unit_descriptors)
+        out = {n: maps[n] for n in sorted(scales)}
         return {n: d[:b] for n, d in out.items()}, {n: d[b:] for n, d in out.items()}
+
+    @property
+    def checkpointing(self) -> bool:
+        """Whether activation checkpointing is on (see :meth:`set_checkpointing`)."""
+        return bool(self.encoder.checkpointing)
+
+    def set_checkpointing(self, enabled: bool = True) -> None:
+        """Activation (gradient) checkpointing of each ViT block (with its cross block) and each decoder
+        stage, only while training with gradients: their inner activations are recomputed in the
+        backward pass instead of kept (less memory, about one more forward pass of those parts per
+        step; the ResNet is not checkpointed). The gradients are those of the plain model."""
+        self.encoder.checkpointing = self.decoder.checkpointing = bool(enabled)
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         """Parameters by part: 'resnet' (frozen in the real-data stage), 'vit' (embedding projection,
