@@ -109,7 +109,7 @@ def _at_pixel(mask: Tensor, xy: Tensor) -> Tensor:
     return mask[b, row, col]
 
 
-def _clip_lowest(per_point: Tensor, valid: Tensor, fraction: float, groups: Tensor | None) -> Tensor:
+def clip_lowest(per_point: Tensor, valid: Tensor, fraction: float, groups: Tensor | None) -> Tensor:
     """Kept mask: within each group, drop the floor(fraction * n_valid) lowest valid losses."""
     kept = valid.clone()
     if fraction <= 0:
@@ -131,6 +131,30 @@ def _clip_lowest(per_point: Tensor, valid: Tensor, fraction: float, groups: Tens
     return flat_kept.view_as(valid)
 
 
+def usable_points(
+    pts_s: Tensor,
+    pts_t: Tensor,
+    image_hw: tuple[int, int],
+    valid: Tensor | None = None,
+    mask_s: Tensor | None = None,
+    mask_t: Tensor | None = None,
+) -> Tensor:
+    """(B, K) bool: the labelled points that enter the loss (both ends inside the image and its field of
+    view); what :func:`rmsr_loss` reports as ``valid``. Needs no descriptors."""
+    h, w = image_hw
+    b, k = pts_s.shape[:2]
+    pts_s, pts_t = pts_s.float(), pts_t.float()
+    ok = torch.ones(b, k, dtype=torch.bool, device=pts_s.device) if valid is None else valid.bool().clone()
+    ok &= _inside(pts_s, h, w) & _inside(pts_t, h, w)
+    for m, pts, name in ((mask_t, pts_t, "mask_t"), (mask_s, pts_s, "mask_s")):
+        if m is None:
+            continue
+        if m.shape != (b, h, w):
+            raise ValueError(f"{name} must be (B, H, W) = {(b, h, w)}, got {tuple(m.shape)}")
+        ok &= _at_pixel(m.bool(), torch.nan_to_num(pts))
+    return ok
+
+
 def rmsr_loss(
     desc_s: dict[int, Tensor],
     desc_t: dict[int, Tensor],
@@ -142,6 +166,7 @@ def rmsr_loss(
     cfg: LossConfig | None = None,
     groups: Tensor | None = None,
     n_groups: int | None = None,
+    kept: Tensor | None = None,
 ) -> LossOutput:
     """Robust multi-scale response loss for a batch of pairs.
 
@@ -152,6 +177,8 @@ def rmsr_loss(
       out of the softmax; points whose source/target pixel is outside the image or mask are dropped.
     groups: (B,) integer group (e.g. domain) per sample: clipping then acts within each group and
       ``per_group`` holds each group's mean (``n_groups`` entries, default max+1).
+    kept: (B, K) bool, the points to keep decided elsewhere (over a whole batch that is fed in
+      micro-batches, ``matcher.train.step``): replaces residual clipping; only valid points are kept.
 
     Per point: ``sum_n w_n * (logsumexp_{P in FOV_n} sigma <f_s, f_t(P)> - sigma <f_s, f_t(P_t,n)>)``.
     Computed in float32 even under autocast. Memory: one (B, K, H*W) logit tensor per scale.
@@ -173,14 +200,7 @@ def rmsr_loss(
     with torch.autocast(device_type=device.type, enabled=False):
         pts_s = pts_s.float()
         pts_t = pts_t.float()
-        ok = torch.ones(b, k, dtype=torch.bool, device=device) if valid is None else valid.bool().clone()
-        ok &= _inside(pts_s, h, w) & _inside(pts_t, h, w)
-        for m, pts, name in ((mask_t, pts_t, "mask_t"), (mask_s, pts_s, "mask_s")):
-            if m is None:
-                continue
-            if m.shape != (b, h, w):
-                raise ValueError(f"{name} must be (B, H, W) = {(b, h, w)}, got {tuple(m.shape)}")
-            ok &= _at_pixel(m.bool(), torch.nan_to_num(pts))
+        ok = usable_points(pts_s, pts_t, (h, w), valid, mask_s, mask_t)
         safe_s = torch.where(ok[..., None], pts_s, torch.zeros_like(pts_s))
         safe_t = torch.where(ok[..., None], pts_t, torch.zeros_like(pts_t))
 
@@ -205,7 +225,12 @@ def rmsr_loss(
             per_scale_ce[n] = ce
             per_point = per_point + weights[n] * ce
 
-        kept = _clip_lowest(per_point, ok, cfg.clip_fraction, groups)
+        if kept is None:
+            kept = clip_lowest(per_point, ok, cfg.clip_fraction, groups)
+        else:
+            if kept.shape != (b, k):
+                raise ValueError(f"kept must be (B, K) = {(b, k)}, got {tuple(kept.shape)}")
+            kept = kept.bool() & ok
         keptf = kept.float()
         n_kept = keptf.sum()
         # per_point comes from the maps even where it is 0, so an empty batch still gives a graph.

@@ -19,7 +19,9 @@ gradient is then ``sum_d w_d g_d`` built from the per-task gradients already com
 step costs one forward and T backward passes and no extra one. Under DDP the per-task gradients
 are all-reduced (each rank's sum over its points, divided by the global point count), which gives
 exactly the gradients of the global batch; ordinary steps go through DDP with the loss scaled so
-that DDP's averaging also yields the global ``sum_d w_d L_d``.
+that DDP's averaging also yields the global ``sum_d w_d L_d``. A stage's ``accumulate = N`` feeds each
+batch as N micro-batches with the same gradient (kept points and their counts are fixed for the whole
+batch first); the recipe's ``checkpointing`` switches on activation checkpointing in the model.
 
 Run with ``endomix train`` or, for several processes, ``torchrun --nproc_per_node N -m endomix train``
 (same options). Randomness: the sampler and the items derive from ``(seed, epoch, ...)``, the global

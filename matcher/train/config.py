@@ -64,6 +64,10 @@ class StageConfig:
     domain_weights: dict[str, float] = field(default_factory=dict)  # balanced sampling; missing = 1
     grad_clip: float = 0.0  # max gradient norm; 0 = off
     required: bool = True  # false: skip the stage (with a warning) if no pair matches
+    # Gradient accumulation: each optimiser step's batch (batch_size pairs, all ranks together) is split
+    # into this many micro-batches, forward + backward one at a time; the gradient is that of the whole
+    # batch (docs/training.md), only the peak memory shrinks. 1 = off.
+    accumulate: int = 1
 
     def validate(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
@@ -83,6 +87,9 @@ class StageConfig:
             raise InputError(f"stage '{self.name}': min_lr_ratio must be in [0, 1]")
         if self.grad_clip < 0:
             raise InputError(f"stage '{self.name}': grad_clip must be >= 0 (0 = off), got {self.grad_clip}")
+        if isinstance(self.accumulate, bool) or not 1 <= self.accumulate <= self.batch_size:
+            raise InputError(f"stage '{self.name}': accumulate (micro-batches per optimiser step) must be in "
+                             f"[1, batch_size={self.batch_size}], got {self.accumulate}")
         bad = {k: v for k, v in self.domain_weights.items()
                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0}
         if bad:
@@ -101,6 +108,9 @@ class TrainConfig:
     log_every: int = 10  # steps between TensorBoard/log lines
     checkpoint_every: int = 0  # steps between mid-epoch last.pt saves; 0 = epoch ends only
     tensorboard: bool = True
+    # Activation checkpointing of the ViT blocks and the decoder (EndoMatcher.set_checkpointing): less
+    # memory for about one more forward pass of those parts per step, the same gradients.
+    checkpointing: bool = False
 
     def validate(self) -> None:
         if not self.stages:
@@ -130,6 +140,23 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
 def config_json(cfg: TrainConfig) -> str:
     """The recipe as a canonical JSON string (stored in checkpoints, compared on resume)."""
     return json.dumps(to_dict(cfg), sort_keys=True)
+
+
+#: Recipe keys that trade memory for time without changing what is learnt: ``--resume`` ignores them, so
+#: a run can continue with another setting (and runs saved before these keys existed still resume).
+MEMORY_KEYS = ("checkpointing",)
+MEMORY_STAGE_KEYS = ("accumulate",)
+
+
+def resume_view(config: dict[str, Any]) -> dict[str, Any]:
+    """A recipe dict (parsed :func:`config_json`) without :data:`MEMORY_KEYS`, as compared on resume."""
+    out = {k: v for k, v in config.items() if k not in MEMORY_KEYS}
+    if isinstance(out.get("stages"), list):
+        out["stages"] = [
+            {k: v for k, v in st.items() if k not in MEMORY_STAGE_KEYS} if isinstance(st, dict) else st
+            for st in out["stages"]
+        ]
+    return out
 
 
 def model_config(cfg: TrainConfig) -> ModelConfig:

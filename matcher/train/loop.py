@@ -32,7 +32,15 @@ from matcher.checkpoint import (
 from matcher.data import _torch_seed
 from matcher.loss import LossConfig
 from matcher.model import build_model, config_dict, count_parameters
-from matcher.train.config import SELECT_METRIC, RunOptions, StageConfig, TrainConfig, config_json, model_config
+from matcher.train.config import (
+    SELECT_METRIC,
+    RunOptions,
+    StageConfig,
+    TrainConfig,
+    config_json,
+    model_config,
+    resume_view,
+)
 from matcher.train.data import StageData, build_stage_data
 from matcher.train.distributed import DistContext, check_ranks_agree, init_distributed, shutdown_distributed
 from matcher.train.optim import build_optimizer, build_scheduler, set_backbone_frozen
@@ -123,6 +131,7 @@ class Trainer:
             log.info("bf16 autocast on CPU: supported, but often slower than float32 there")
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts them)
         self.model = model if model is not None else build_model(model_config(cfg), cfg.model.pretrained)
+        _set_checkpointing(self.model, cfg.checkpointing)
         if options.init is not None:
             if options.resume:
                 raise InputError("--init starts a new run from a checkpoint's weights and --resume continues "
@@ -144,8 +153,9 @@ class Trainer:
         last = self.out / "last.pt"
         if self.opts.resume:
             state = load_checkpoint(resolve_resume(self.out))
-            if state.get("config") != config_json(self.cfg):
-                old, new = json.loads(state.get("config") or "{}"), json.loads(config_json(self.cfg))
+            old = resume_view(json.loads(state.get("config") or "{}"))
+            new = resume_view(json.loads(config_json(self.cfg)))
+            if old != new:
                 diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
                 raise InputError(
                     f"--resume: the recipe differs from the one {self.out} was trained with "
@@ -440,6 +450,17 @@ def _non_finite_stop(exc: NonFiniteError, step: int, stage: str, names: list[str
     verb = "became" if exc.component == "weights" else "is"
     return InputError(f"training stopped at step {step} (stage '{stage}'): the {what} {verb} {exc.value} (not "
                       f"finite); {kept}; lower the stage's lr or set grad_clip, and check the data")
+
+
+def _set_checkpointing(model: nn.Module, enabled: bool) -> None:
+    """Switch the model's activation checkpointing to the recipe's ``checkpointing``."""
+    fn = getattr(model, "set_checkpointing", None)
+    if fn is None:
+        if enabled:
+            raise InputError(f"checkpointing = true needs a model with set_checkpointing (EndoMatcher), got "
+                             f"{type(model).__name__}; set checkpointing = false")
+        return
+    fn(enabled)
 
 
 def _trainable_count(model: nn.Module, stage: StageConfig) -> int:

@@ -1,9 +1,10 @@
-"""One optimiser step, with or without MGDA (:func:`train_step`); see the package docstring and
-docs/training.md for how the per-task gradients are combined.
+"""One optimiser step, with or without MGDA, in one pass or in micro-batches (:func:`train_step`); see the
+package docstring and docs/training.md for how the per-task gradients are combined.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -13,7 +14,7 @@ import torch.distributed as tdist
 from torch import Tensor, nn
 
 from endomix.errors import EndomixError
-from matcher.loss import LossConfig, rmsr_loss
+from matcher.loss import LossConfig, clip_lowest, rmsr_loss, usable_points
 from matcher.mgda import mgda_weights, task_gradients
 from matcher.train.config import StageConfig
 from matcher.train.distributed import DistContext, all_reduce_sum
@@ -92,7 +93,7 @@ def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, Tensor) else v) for k, v in batch.items()}
 
 
-def _forward_loss(net: nn.Module, batch: dict[str, Any], ctx: StepContext):
+def _forward_loss(net: nn.Module, batch: dict[str, Any], ctx: StepContext, kept: Tensor | None = None):
     amp = torch.bfloat16 if ctx.bf16 else None
     desc_s, desc_t = net(batch["image_s"], batch["image_t"], amp_dtype=amp)
     return rmsr_loss(
@@ -106,6 +107,7 @@ def _forward_loss(net: nn.Module, batch: dict[str, Any], ctx: StepContext):
         cfg=ctx.loss_cfg,
         groups=batch["domain"],
         n_groups=ctx.n_domains,
+        kept=kept,
     )
 
 
@@ -136,12 +138,24 @@ def _combined_grad(grads: list[Tensor], w: Tensor, params: list[nn.Parameter]) -
         off += n
 
 
+def _weighted_loss(s: Tensor, n_global: Tensor, weights: dict[int, float], ctx: StepContext) -> Tensor:
+    """This rank's share of the step loss from per-domain sums ``s``: ``sum_d w_d s_d / N_d`` with the
+    given weights, or, without weights, the plain mean over every kept point of the global batch."""
+    if weights:
+        w_full = torch.zeros(ctx.n_domains, device=ctx.dist.device)
+        for t, wv in weights.items():
+            w_full[t] = wv
+        return (w_full * s / n_global.clamp(min=1.0)).sum()
+    return s.sum() / n_global.sum().clamp(min=1.0)
+
+
 def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in_stage: int) -> StepResult:
     """One optimiser step on one (local share of a) batch; returns global figures.
 
     Task weights: MGDA on the domains present in the global batch (solved every ``mgda_every``
     steps, reused otherwise; weight 1 when a single domain is present), or, without MGDA, the plain
-    mean over every kept point of the batch.
+    mean over every kept point of the batch. With ``stage.accumulate`` > 1 the batch goes through the
+    network in that many micro-batches (see :func:`_accumulate`); the gradient is the same.
     """
     dist = ctx.dist
     params = trainable_parameters(ctx.model)
@@ -160,33 +174,34 @@ def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in
         mgda.noted_single = True
     solve = use_mgda and _needs_solve(mgda, tasks, step_in_stage, ctx.stage.mgda_every)
     net = ctx.model if (solve or ctx.ddp is None) else ctx.ddp
+    # The weights of an ordinary step are known before the forward pass; a solve finds them below.
+    weights: dict[int, float] = {}
+    if use_mgda and not solve:
+        w_t = mgda.weights[tasks].float()
+        weights = dict(zip(tasks, (w_t / w_t.sum()).tolist(), strict=False))
+    elif not use_mgda and len(tasks) == 1:
+        weights = {tasks[0]: 1.0}
     ctx.optimizer.zero_grad(set_to_none=True)
-    out = _forward_loss(net, batch, ctx)
-    s_local, n_local = _task_sums(out, domains, ctx.n_domains)
-    n_global = all_reduce_sum(n_local.detach().clone(), dist)
-    s_global = all_reduce_sum(s_local.detach().clone(), dist)
-    loss_d = s_global / n_global.clamp(min=1.0)
-    # A NaN loss makes NaN gradients and then NaN weights: stop before anything is applied.
-    _finite_or_raise(loss_d[tasks], "loss", tasks)
-    if use_mgda:
-        if solve:
-            w_t = _solve_and_step_grads(ctx, s_local, n_local, n_global, loss_d, tasks, params, mgda)
-        else:
-            w_t = mgda.weights[tasks].float()
-            w_t = w_t / w_t.sum()
-        weights = dict(zip(tasks, w_t.tolist(), strict=False))
+    if ctx.stage.accumulate > 1:
+        s_global, n_global, loss_d, w_solved = _accumulate(ctx, net, batch, domains, tasks, solve, weights,
+                                                           params, mgda)
     else:
-        weights = {t: 1.0 for t in tasks} if len(tasks) == 1 else {}
-    if not (use_mgda and solve):
-        if weights:
-            w_full = torch.zeros(ctx.n_domains, device=dist.device)
-            for t, wv in weights.items():
-                w_full[t] = wv
-            local = (w_full * s_local / n_global.clamp(min=1.0)).sum()
-        else:  # plain mean over every kept point of the global batch
-            local = s_local.sum() / n_global.sum().clamp(min=1.0)
-        # DDP averages gradients over ranks; scaling by the world size makes that the global sum.
-        (local * dist.world_size).backward()
+        out = _forward_loss(net, batch, ctx)
+        s_local, n_local = _task_sums(out, domains, ctx.n_domains)
+        n_global = all_reduce_sum(n_local.detach().clone(), dist)
+        s_global = all_reduce_sum(s_local.detach().clone(), dist)
+        loss_d = s_global / n_global.clamp(min=1.0)
+        # A NaN loss makes NaN gradients and then NaN weights: stop before anything is applied.
+        _finite_or_raise(loss_d[tasks], "loss", tasks)
+        if solve:
+            by_task: dict[int, Tensor] = {}
+            _add_task_grads(by_task, s_local, n_local, n_global, tasks, params)
+            w_solved = _solve_and_set_grads(ctx, by_task, loss_d, tasks, params, mgda)
+        else:
+            # DDP averages gradients over ranks; scaling by the world size makes that the global sum.
+            (_weighted_loss(s_local, n_global, weights, ctx) * dist.world_size).backward()
+    if solve:
+        weights = dict(zip(tasks, w_solved.tolist(), strict=False))
     _finite_or_raise(_grad_sums(params), "gradient", None)
     if ctx.stage.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(params, ctx.stage.grad_clip)
@@ -205,33 +220,120 @@ def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in
         task_losses={t: float(loss_d[t]) for t in tasks},
         weights=weights,
         lr=lr,
-        mgda_solved=bool(use_mgda and solve),
+        mgda_solved=bool(solve),
         points=int(n_global.sum()),
     )
 
 
-def _solve_and_step_grads(
+def _micro_batches(batch: dict[str, Any], n: int) -> list[dict[str, Any]]:
+    """The batch in ``n`` consecutive slices of near-equal size (empty ones left out)."""
+    size = batch["image_s"].shape[0]
+    bounds = [round(i * size / n) for i in range(n + 1)]
+    return [
+        {k: (v[a:b] if isinstance(v, Tensor) else v) for k, v in batch.items()}
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        if b > a
+    ]
+
+
+def _batch_kept(ctx: StepContext, parts: list[dict[str, Any]], batch: dict[str, Any], domains: Tensor) -> Tensor:
+    """The (B, K) kept points of the whole local batch, as one forward pass of it would keep them.
+
+    Residual clipping drops the lowest losses of each domain over the whole batch, so with
+    ``clip_fraction`` > 0 a forward pass without gradients (no activations kept) over the
+    micro-batches finds them first. It runs in a forked RNG, so the forward passes with gradients see
+    the random state they would have seen without it.
+    """
+    h, w = batch["image_s"].shape[-2:]
+    ok = usable_points(batch["pts_s"], batch["pts_t"], (h, w), batch["valid"], batch["mask_s"], batch["mask_t"])
+    if ctx.loss_cfg.clip_fraction <= 0:
+        return ok
+    devices = [ctx.dist.device] if ctx.dist.device.type == "cuda" else []
+    with torch.no_grad(), torch.random.fork_rng(devices=devices):
+        per_point = torch.cat([_forward_loss(ctx.model, p, ctx).per_point for p in parts])
+    return clip_lowest(per_point, ok, ctx.loss_cfg.clip_fraction, domains)
+
+
+def _accumulate(
     ctx: StepContext,
+    net: nn.Module,
+    batch: dict[str, Any],
+    domains: Tensor,
+    tasks: list[int],
+    solve: bool,
+    weights: dict[int, float],
+    params: list[nn.Parameter],
+    mgda: MGDAState,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """Forward and backward of the batch in ``stage.accumulate`` micro-batches, with the gradient of
+    one pass over the whole batch in ``.grad``; returns (s_global, n_global, loss_d, solved weights).
+
+    Exact because the step loss is linear in the per-point losses once the kept points and their
+    global counts ``N_d`` are fixed: both are found before any backward pass (:func:`_batch_kept`), so
+    each micro-batch adds its own ``sum_d w_d s_d / N_d`` (or its per-task gradients, for an MGDA
+    solve, which then runs once on the summed per-task gradients).
+    """
+    dist = ctx.dist
+    parts = _micro_batches(batch, ctx.stage.accumulate)
+    kept = _batch_kept(ctx, parts, batch, domains)
+    n_local = torch.zeros(ctx.n_domains, device=dist.device).index_add(0, domains, kept.float().sum(1))
+    n_global = all_reduce_sum(n_local.clone(), dist)
+    s_local = torch.zeros(ctx.n_domains, device=dist.device)
+    by_task: dict[int, Tensor] = {}
+    lo = 0
+    for i, part in enumerate(parts):
+        hi = lo + part["image_s"].shape[0]
+        # Under DDP only the last micro-batch's backward all-reduces (the summed) gradients.
+        sync = i == len(parts) - 1 or net is ctx.model
+        with contextlib.nullcontext() if sync else net.no_sync():
+            out = _forward_loss(net, part, ctx, kept=kept[lo:hi])
+            s, n = _task_sums(out, domains[lo:hi], ctx.n_domains)
+            s_local += s.detach()
+            if solve:
+                _add_task_grads(by_task, s, n, n_global, tasks, params)
+            else:
+                (_weighted_loss(s, n_global, weights, ctx) * dist.world_size).backward()
+        lo = hi
+    s_global = all_reduce_sum(s_local.clone(), dist)
+    loss_d = s_global / n_global.clamp(min=1.0)
+    # Nothing is applied before the optimiser step, so checking the loss here still stops in time.
+    _finite_or_raise(loss_d[tasks], "loss", tasks)
+    w = _solve_and_set_grads(ctx, by_task, loss_d, tasks, params, mgda) if solve else None
+    return s_global, n_global, loss_d, w
+
+
+def _add_task_grads(
+    by_task: dict[int, Tensor],
     s_local: Tensor,
     n_local: Tensor,
     n_global: Tensor,
+    tasks: list[int],
+    params: list[nn.Parameter],
+) -> None:
+    """Add to ``by_task`` the flat gradient of ``s_d / N_d`` for each task with kept points here (this
+    rank's batch or micro-batch). ``N_d`` is the global count of kept points, so the sum over ranks
+    (and micro-batches) is the gradient of the global task mean. One task at a time, so at most one
+    gradient beyond the sums is held."""
+    local_tasks = [t for t in tasks if float(n_local[t]) > 0]
+    for i, t in enumerate(local_tasks):
+        loss = s_local[t] / n_global[t].clamp(min=1.0)
+        g = task_gradients([loss], params, retain_graph=i < len(local_tasks) - 1)[0]
+        by_task[t] = by_task[t].add_(g) if t in by_task else g
+
+
+def _solve_and_set_grads(
+    ctx: StepContext,
+    by_task: dict[int, Tensor],
     loss_d: Tensor,
     tasks: list[int],
     params: list[nn.Parameter],
     mgda: MGDAState,
 ) -> Tensor:
-    """Per-task gradients (all-reduced), MGDA weights, and the combined gradient in ``.grad``.
+    """Per-task gradients all-reduced, MGDA weights, and the combined gradient in ``.grad``.
 
-    Each rank differentiates its own sum of the task's kept losses divided by the global count of
-    kept points, so the all-reduced sum is the gradient of the global task mean. Tasks absent from
-    this rank contribute zeros without a backward pass.
+    Tasks absent from this rank contribute zeros without a backward pass.
     """
     dist = ctx.dist
-    local_tasks = [t for t in tasks if float(n_local[t]) > 0]
-    losses = [s_local[t] / n_global[t].clamp(min=1.0) for t in local_tasks]
-    by_task = dict(
-        zip(local_tasks, task_gradients(losses, params, retain_graph=False) if losses else [], strict=False)
-    )
     numel = sum(p.numel() for p in params)
     grads = [
         all_reduce_sum(by_task[t] if t in by_task else torch.zeros(numel, device=dist.device), dist)
