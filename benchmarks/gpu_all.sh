@@ -25,4 +25,13 @@ tail -n 3 "$RES/gpu_match.log"
 # build-sfm with the SIFT and ALIKED+LightGlue seeds, seconds per stage (issue 17; needs pycolmap)
 timeout 420 python3 benchmarks/gpu_sfm.py > "$RES/gpu_sfm.json" 2> "$RES/gpu_sfm.log" || rc=$?
 tail -n 3 "$RES/gpu_sfm.log"; cat "$RES/gpu_sfm.json"
+# Peak memory of the base train step at 384 px, batch 16, bf16, two-domain MGDA (about 2 minutes more): with
+# activation checkpointing in 1, 2 and 4 micro-batches (pipelines/train_base_24gb.toml uses 4), and without
+# it. Prints whether each peak fits a 24 GB card (issue 21).
+timeout 300 python3 benchmarks/speed/bench_train_memory.py --device cuda --bf16 --batches 16 --domains 2 \
+    --checkpointing on --accumulate 1,2,4 --json-out "$RES/gpu_train_memory.json" > "$RES/gpu_train_memory.log" 2>&1 \
+    || rc=$?
+timeout 120 python3 benchmarks/speed/bench_train_memory.py --device cuda --bf16 --batches 16 --domains 2 \
+    --checkpointing off --json-out "$RES/gpu_train_memory_off.json" >> "$RES/gpu_train_memory.log" 2>&1 || rc=$?
+grep -E "^measured|no CUDA|failed" "$RES/gpu_train_memory.log"
 exit $rc
