@@ -150,6 +150,28 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     return obj
 
 
+def parse_settings(items: list[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` flags as dotted-key overrides; each VALUE is parsed as a TOML value (``0.5``,
+    ``true``, ``"text"``, ``[1, 2]``), never evaluated as code. A bare word is taken as a string."""
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not all(p.isidentifier() for p in key.split(".")):
+            raise InputError(f"--set {item!r}: expected KEY=VALUE with a dotted key, e.g. data.augment.p_warp=0.5")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            if not raw.strip() or any(c in raw for c in "[]{}\"=\n"):
+                msg = f"--set {item!r}: the value is not a TOML value (quote text: KEY='\"text\"')"
+                raise InputError(msg) from None
+            value = raw.strip()
+        out[key] = value
+    return out
+
+
 def load_config(
     cls: type[T],
     path: str | Path | None = None,
@@ -183,6 +205,8 @@ def load_config(
         parts = key.split(".")
         for part in parts[:-1]:
             target = target.setdefault(part, {})
+            if not isinstance(target, dict):
+                raise InputError(f"config key '{key}': '{part}' is a value, not a table")
         target[parts[-1]] = list(value) if isinstance(value, tuple) else value
     return from_dict(cls, data)
 

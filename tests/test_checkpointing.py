@@ -17,7 +17,6 @@ from endomix.errors import InputError
 from endomix.labels.synthetic import SyntheticConfig, build_synthetic
 from endomix.shards import ShardDataset
 from matcher.checkpoint import load_checkpoint
-from matcher.data import PairDataset
 from matcher.loss import LossConfig, rmsr_loss
 from matcher.model import PRESETS, build_model
 from matcher.train import (
@@ -34,6 +33,7 @@ from matcher.train import (
     train_step,
 )
 from matcher.train.config import resume_view
+from matcher.train.dataset import PairDataset
 
 REPO = Path(__file__).resolve().parents[1]
 TINY64 = dataclasses.replace(PRESETS["tiny"], img_size=64)

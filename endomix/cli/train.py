@@ -79,6 +79,14 @@ def register(app: typer.Typer) -> None:
         ] = None,
         seed: Annotated[int | None, typer.Option("--seed", help="Override the recipe's seed.")] = None,
         workers: Annotated[int | None, typer.Option("--workers", help="Override data.workers.")] = None,
+        settings: Annotated[
+            list[str] | None,
+            typer.Option(
+                "--set",
+                help="Override a recipe key outside [[stages]]: KEY=VALUE with a dotted key and a TOML value, "
+                "e.g. --set data.augment.p_warp=0.5 (repeatable).",
+            ),
+        ] = None,
         json_out: JsonOut = False,
         verbose: Verbose = False,
         quiet: Quiet = False,
@@ -89,6 +97,7 @@ def register(app: typer.Typer) -> None:
 
         Several processes: torchrun --nproc_per_node 4 -m endomix train --config ... --data ... --out ...
         """
+        from endomix.config import parse_settings
         from endomix.errors import InputError
 
         def body() -> None:
@@ -101,7 +110,7 @@ def register(app: typer.Typer) -> None:
                 raise InputError("no training data: pass one or more datasets with --data")
             if max_steps is not None and max_steps < 1:
                 raise InputError("--max-steps must be at least 1")
-            cfg = load_train_config(config, {"seed": seed, "data.workers": workers})
+            cfg = load_train_config(config, {**parse_settings(settings or []), "seed": seed, "data.workers": workers})
             opts = RunOptions(
                 device=device, bf16=bf16, max_steps=max_steps or 0, resume=resume, val_data=tuple(val or ()),
                 init=init,

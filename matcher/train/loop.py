@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -19,6 +20,7 @@ import torch.distributed as tdist
 from torch import nn
 
 from endomix.errors import InputError
+from endomix.paths import atomic_write
 from endomix.progress import progress
 from matcher.checkpoint import (
     init_from_checkpoint,
@@ -147,6 +149,8 @@ class Trainer:
         self.best_by_stage: dict[str, float] = {}
         self.validation: dict[str, dict[str, Any]] = {}
         self._check_out()
+        if not options.resume and self.dist.main:
+            (self.out / "history.jsonl").unlink(missing_ok=True)  # a new run's curve starts empty
 
     # ---- set-up ----
     def _check_out(self) -> None:
@@ -355,12 +359,34 @@ class Trainer:
                 p.best, improved = score, True
             self.best_by_stage[stage.name] = p.best
         self._save("last.pt", sc, metrics)
+        self._append_history(sc, metrics)
         if improved or not metrics:
             # Without validation pairs, best.pt is simply the latest weights (so it always exists).
             self._save("best.pt", sc, metrics)
         self.rows.append(self._row(sc, p.epoch, losses, metrics, time.time() - t0))
         if self.opts.max_steps and p.global_step >= self.opts.max_steps and not self._is_last_epoch(sc):
             self.stopped = True
+
+    def _append_history(self, sc: _StageRun, metrics: dict[str, Any] | None) -> None:
+        """One JSON line per finished epoch in ``history.jsonl``: the validation curve of the whole run,
+        resumes included (the epoch table of ``run`` only covers the last invocation)."""
+        if not self.dist.main:
+            return
+        p = self.progress
+        line = {"stage": sc.stage.name, "epoch": p.epoch, "global_step": p.global_step,
+                "val": {dom: {k: float(v) for k, v in row.items()} for dom, row in (metrics or {}).items()}}
+        path = self.out / "history.jsonl"
+        kept = []
+        if path.exists():
+            # A resumed run replays nothing, but a crash between last.pt and this line may have left
+            # lines of epochs the checkpoint does not hold: keep only those before this epoch.
+            for raw in path.read_text().splitlines():
+                with contextlib.suppress(ValueError):
+                    old = json.loads(raw)
+                    if old.get("global_step", 0) < p.global_step:
+                        kept.append(raw)
+        kept.append(json.dumps(line, allow_nan=False, default=str))
+        atomic_write(path, "\n".join(kept) + "\n")
 
     def _is_last_epoch(self, sc: _StageRun) -> bool:
         return (
