@@ -118,6 +118,7 @@ def gap_buckets(dataset: Path) -> dict[str, float]:
 def run_one(name: str, matcher: str, clip: Path, gt: Path | None, fmt: str, out: Path, args) -> dict:
     import shutil
 
+    from endomix.config import override
     from endomix.errors import EndomixError
     from endomix.labels.sfm.build import build_sfm
     from endomix.labels.sfm.config import SfmConfig
@@ -125,19 +126,20 @@ def run_one(name: str, matcher: str, clip: Path, gt: Path | None, fmt: str, out:
 
     ds = out / f"{name}-{matcher}"
     shutil.rmtree(ds, ignore_errors=True)
-    cfg = SfmConfig(matcher=matcher, max_gap=20, seed=0, device=args.device,
-                    lightglue_max_keypoints=args.max_keypoints, hybrid_min_sift_matches=args.hybrid_min,
-                    hybrid_all_pairs=args.hybrid_all,
-                    # the pure learned seeds get the sparse graph; sift and sift+<learned> the default one
-                    **({"window": args.window, "long_gaps": tuple(args.long_gaps)}
-                       if matcher in ("disk-lightglue", "aliked-lightglue") or args.same_graph else {}))
+    cfg = override(SfmConfig(seed=0, device=args.device), {
+        "matching.matcher": matcher, "labels.max_gap": 20, "matching.lightglue.max_keypoints": args.max_keypoints,
+        "matching.hybrid_min_sift_matches": args.hybrid_min, "matching.hybrid_all_pairs": args.hybrid_all,
+        # the pure learned seeds get the sparse graph; sift and sift+<learned> the default one
+        **({"pairs.window": args.window, "pairs.long_gaps": tuple(args.long_gaps)}
+           if matcher in ("disk-lightglue", "aliked-lightglue") or args.same_graph else {})})
     h = _Seconds()
     logging.getLogger("endomix").addHandler(h)
     t0 = time.perf_counter()
     union = "+" in matcher and (args.hybrid_all or args.hybrid_min >= 10**6)
     label = f"{matcher} (every pair)" if union else (f"{matcher} (< {args.hybrid_min})" if "+" in matcher else matcher)
-    row: dict = {"data": name, "matcher": label, "window": cfg.window, "long_gaps": list(cfg.long_gaps),
-                 "max_keypoints": cfg.lightglue_max_keypoints if matcher != "sift" else cfg.sift_max_keypoints}
+    m = cfg.matching
+    row: dict = {"data": name, "matcher": label, "window": cfg.pairs.window, "long_gaps": list(cfg.pairs.long_gaps),
+                 "max_keypoints": m.lightglue.max_keypoints if matcher != "sift" else m.sift.max_keypoints}
     try:
         man = build_sfm([clip], ds, cfg, cache_dir=out / "cache" / f"{name}-{matcher}", keep_cache=True)
     except EndomixError as exc:

@@ -62,6 +62,7 @@ def make_clip(sim_dir: Path, clip_dir: Path, frames: int, size: int, seed: int) 
 
 
 def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> None:
+    from endomix.config import override
     from endomix.errors import EndomixError
     from endomix.features.matchers import make_matcher, match_clip
     from endomix.geometry import erode_mask
@@ -69,28 +70,30 @@ def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> N
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
     from endomix.labels.sfm.config import SfmConfig
     from endomix.labels.sfm.labels import label_model
-    from endomix.labels.sfm.pairs import sfm_pairs
+    from endomix.labels.sfm.seed import seed_pairs
 
-    cfg = SfmConfig(matcher=matcher, loftr_allow_random=True, loftr_download=False, device="auto")
+    cfg = override(SfmConfig(device="auto"), {"matching.matcher": matcher, "matching.loftr.allow_random": True,
+                                              "matching.loftr.download": False})
     clip = load_clip(clip_dir)
     n = n_frames or clip.n_frames
     frames = [clip.read_frame(i) for i in range(n)]
     mask = clip.fov_mask()
     h, w = mask.shape
-    pairs = sfm_pairs(n, cfg.window, cfg.long_gaps, cfg.max_gap)
+    pairs = seed_pairs(cfg, n)
     out: dict = {"matcher": matcher, "frames": n, "pairs": int(len(pairs))}
-    m = make_matcher(cfg, "cuda" if matcher != "sift" and _cuda() else "cpu")
+    m = make_matcher(cfg.matching, "cuda" if matcher != "sift" and _cuda() else "cpu", cfg.mask_erode_px, cfg.seed)
     t = time.perf_counter()
-    graph = match_clip(m, frames, [mask] * n, pairs, cfg.cell_px, cfg.mask_erode_px)
+    graph = match_clip(m, frames, [mask] * n, pairs, cfg.matching.cell_px, cfg.mask_erode_px)
     out["matching_s"] = time.perf_counter() - t
     out["seed_matches"] = graph.num_matches
     try:
         t = time.perf_counter()
-        model = reconstruct(graph, np.arange(n), w, h, parse_camera(cfg.camera, w, h), cfg, seed=0)
+        model = reconstruct(graph, np.arange(n), w, h, parse_camera(cfg.intrinsics.camera, w, h), cfg.mapping,
+                            seed=0)
         out["mapping_s"] = time.perf_counter() - t
         out["registered"] = int(len(model.frame_ids))
         t = time.perf_counter()
-        lab = label_model(model, erode_mask(mask, cfg.mask_erode_px), cfg, seed=0)
+        lab = label_model(model, erode_mask(mask, cfg.mask_erode_px), cfg.labels, seed=0)
         out["labelling_s"] = time.perf_counter() - t
         out["labelled_pairs"] = int(len(lab.pairs))
         out["corr_per_pair_mean"] = lab.stats["corr_per_pair_mean"]
@@ -101,28 +104,28 @@ def _stages(clip_dir: str, matcher: str, n_frames: int | None, q: mp.Queue) -> N
     q.put(out)
 
 
-# Named SIFT recipes (SfmConfig overrides) for --recipes; "before" is the path before issue 11.
+# Named SIFT recipes (SfmConfig overrides, endomix.config.override) for --recipes; "before" is the path
+# before issue 11.
 RECIPES = {
-    "before": {"sift_matching": "opencv", "verify_threads": 1, "verify_model": "shared_focal", "label_threads": 1,
-               "long_gap_step": 1, "mapper": "incremental", "ba_global_frames_ratio": 1.1,
-               "ba_global_points_ratio": 1.1, "refine_tracks": False},
+    "before": {"matching.sift.matching": "opencv", "mapping.verify_threads": 1, "mapping.verify_model": "shared_focal",
+               "labels.threads": 1, "pairs.long_gap_step": 1, "mapping.mapper": "incremental",
+               "mapping.ba_global_frames_ratio": 1.1, "mapping.ba_global_points_ratio": 1.1, "refine_tracks": False},
     "after": {},
     # the speed path alone, without issue 9's track refinement (on by default)
     "after-norefine": {"refine_tracks": False},
-    "after-global": {"mapper": "global"},
-    "after-keyframes": {"long_gap_step": 3},
+    "after-global": {"mapping.mapper": "global"},
+    "after-keyframes": {"pairs.long_gap_step": 3},
 }
 
 
 def _whole(clip_dir: str, sim_dir: str, recipe: str, q: mp.Queue, profile: bool = False) -> None:
-    from dataclasses import replace
-
+    from endomix.config import override
     from endomix.ingest.clips import load_clip
     from endomix.labels.sfm.build import reconstruct_clip
     from endomix.labels.sfm.config import SfmConfig
     from endomix.report.audit import AuditConfig, GroundTruth, _open_gt, gap_table, pair_errors, scored_stats
 
-    cfg = replace(SfmConfig(matcher="sift"), **RECIPES[recipe])
+    cfg = override(SfmConfig(), {"matching.matcher": "sift", **RECIPES[recipe]})
     prof = None
     if profile:
         import cProfile

@@ -62,9 +62,12 @@ def _projections(old) -> None:
 
 
 def _labels(old) -> None:
+    from types import SimpleNamespace
+
     import endomix.labels.sfm.labels as new
+    from endomix.config import override
     from endomix.labels.sfm.build import reconstruct_clip
-    from endomix.labels.sfm.config import SfmConfig
+    from endomix.labels.sfm.config import SfmConfig, flat_dict
 
     sys.path.insert(0, "tests")
     from test_build_sfm import make_clip
@@ -73,14 +76,15 @@ def _labels(old) -> None:
     frames = [cv2.resize(cv2.cvtColor(cv2.imread(p), cv2.COLOR_BGR2RGB), (192, 192), interpolation=cv2.INTER_AREA)
               for p in files]
     mask = np.stack(frames).max(axis=0).max(axis=-1) > 20
-    cfg = SfmConfig(matcher="sift", max_gap=10, seed=0)
+    cfg = override(SfmConfig(seed=0), {"matching.matcher": "sift", "labels.max_gap": 10})
+    flat = SimpleNamespace(**flat_dict(cfg))  # the old module reads the config of its day, flat
     with tempfile.TemporaryDirectory() as td:
         model = reconstruct_clip(make_clip(Path(td) / "bladder_c0000", frames, mask, "bladder_c0000"),
                                  cfg, seed=0).model
     for name, dist in ((model.camera_model, model.dist), ("SIMPLE_RADIAL", [-0.2]),
                        ("OPENCV", [-0.1, 0.02, 0.001, -0.002]), ("RADIAL", [-0.15, 0.03])):
         m = dataclasses.replace(model, camera_model=name, dist=np.asarray(dist, np.float64))
-        lo, ln = old.label_model(m, mask, cfg, seed=0), new.label_model(m, mask, cfg, seed=0)
+        lo, ln = old.label_model(m, mask, flat, seed=0), new.label_model(m, mask, cfg.labels, seed=0)
         same = (np.array_equal(lo.pairs, ln.pairs) and len(lo.correspondences) == len(ln.correspondences)
                 and all(np.array_equal(x, y) for x, y in zip(lo.correspondences, ln.correspondences, strict=True)))
         print(f"labels {name:14s} dist {np.round(np.asarray(dist, float), 4).tolist()}: "

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from endomix.config import override
 from endomix.geometry import erode_mask
 from endomix.ingest.clips import load_clip
 from endomix.labels.readers import get_reader
@@ -35,7 +36,7 @@ GAPS = ((1, 5), (6, 10), (11, 20), (1, 20))
 
 def score(model, clip, gt, mask, cfg) -> dict:
     """Every label of ``model`` scored against the ground truth, by gap bucket."""
-    lab = label_model(model, mask, cfg, 0, None)
+    lab = label_model(model, mask, cfg.labels, 0, None)
     sfi = np.asarray(clip.source_frame_indices)
     w, h = clip.meta["size"]
     w0, h0 = gt.seq.size
@@ -74,11 +75,12 @@ def main() -> None:
     w, h = clip.meta["size"]
     model = load_model(args.model, w, h)
     gt = GroundTruth(get_reader("generic")(Path(args.sim)))
-    cfg = SfmConfig(matcher="sift", max_gap=20)
+    cfg = override(SfmConfig(), {"matching.matcher": "sift", "labels.max_gap": 20})
     mask = erode_mask(clip.fov_mask(), cfg.mask_erode_px)
     out = {"before": score(model, clip, gt, mask, cfg)}
     t0 = time.perf_counter()
-    refined, stats = refine_model(model, [clip.read_frame(i) for i in range(clip.n_frames)], mask, cfg, False)
+    refined, stats = refine_model(model, [clip.read_frame(i) for i in range(clip.n_frames)], mask, cfg.refine, False,
+                                  threads=cfg.labels.threads, device=cfg.device)
     out["refine_seconds"] = time.perf_counter() - t0
     out["refine_stats"] = stats
     out["after"] = score(refined, clip, gt, mask, cfg)

@@ -127,11 +127,21 @@ def _coerce(value: Any, tp: Any, key: str, allow_inf: bool = False) -> Any:
     return value
 
 
-def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
-    """Build a dataclass from a plain dict, rejecting unknown keys and filling defaults."""
+def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "", section: str | None = None) -> T:
+    """Build a dataclass from a plain dict, rejecting unknown keys and filling defaults.
+
+    A config whose keys moved into nested tables says where each old key went: ``cls.moved_key(key)``
+    gives its dotted new place, and the error names it under ``[section.table]``.
+    """
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
+    moved = getattr(cls, "moved_key", None)
+    for key in unknown if callable(moved) else ():
+        if (new := moved(key)) is not None:
+            table, _, name = new.rpartition(".")
+            where = ".".join(p for p in (section, table) if p)
+            raise InputError(f"{getattr(cls, 'config_name', cls.__name__)} config: '{key}' moved to [{where}] {name}")
     if unknown:
         raise InputError(
             f"unknown config key '{prefix}{unknown[0]}' for {cls.__name__}; valid keys: {', '.join(sorted(names))}"
@@ -176,15 +186,25 @@ def load_config(
             if not isinstance(raw, dict):
                 raise InputError(f"config file {path}: [{section}] must be a table")
         data = dict(raw)
-    for key, value in (overrides or {}).items():
+    return from_dict(cls, merge(data, overrides or {}), section=section)
+
+
+def merge(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``data`` (a recipe table, not changed) with ``overrides`` applied: ``None`` values skipped,
+    dotted keys (``labels.max_gap``) and nested dicts reaching into nested tables."""
+    out = dict(data)
+    for key, value in overrides.items():
         if value is None:
             continue
-        target = data
-        parts = key.split(".")
-        for part in parts[:-1]:
-            target = target.setdefault(part, {})
-        target[parts[-1]] = list(value) if isinstance(value, tuple) else value
-    return from_dict(cls, data)
+        head, _, rest = key.partition(".")
+        if rest or isinstance(value, dict):
+            sub = out.get(head, {})
+            if not isinstance(sub, dict):
+                raise InputError(f"config key '{head}' must be a table, got {sub!r}")
+            out[head] = merge(sub, {rest: value} if rest else value)
+        else:
+            out[key] = list(value) if isinstance(value, tuple) else value
+    return out
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -216,3 +236,19 @@ def json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     return str(o)
+
+
+def override(cfg: T, changes: dict[str, Any]) -> T:
+    """``cfg`` with fields replaced, dotted keys reaching nested configs: ``{"labels.max_gap": 10}``
+    (``dataclasses.replace`` one level at a time; nothing is validated, as with ``replace``)."""
+    nested: dict[str, dict[str, Any]] = {}
+    top: dict[str, Any] = {}
+    for key, value in changes.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            top[key] = value
+    for head, sub in nested.items():
+        top[head] = override(top.get(head, getattr(cfg, head)), sub)
+    return dataclasses.replace(cfg, **top)  # type: ignore[type-var]

@@ -95,9 +95,9 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_graph_sees_function_level_imports():
     graph = import_graph()
-    assert "endomix.labels.sfm.build" in graph
-    # build.py imports the feature cache inside a function only
-    assert "endomix.features.cache" in graph["endomix.labels.sfm.build"]
+    assert "endomix.labels.sfm.seed_cache" in graph
+    # seed_cache.py imports the feature cache inside functions only
+    assert "endomix.features.cache" in graph["endomix.labels.sfm.seed_cache"]
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
 

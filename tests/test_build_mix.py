@@ -35,8 +35,8 @@ def mix(tmp_path_factory, shared_data):
     rec = root / "recipes"
     rec.mkdir()
     _write(rec / "depth.toml", '[build_depth]\nformat = "generic"\nmax_gap = 4\npoints_per_pair = 200\n')
-    _write(rec / "sfm.toml", '[clip]\nseconds = 10.0\nkeep_tail = true\n\n[build_sfm]\nmatcher = "sift"\n'
-                             'refine_tracks = false\ncomplete_tracks = false\n')
+    _write(rec / "sfm.toml", '[clip]\nseconds = 10.0\nkeep_tail = true\n\n[build_sfm]\nrefine_tracks = false\n'
+                             'complete_tracks = false\nmatching.matcher = "sift"\n')
     _write(rec / "synthetic.toml", "[build_synthetic]\nsize = 96\npairs_per_image = 1\ncorr_per_pair = 200\n"
                                    "video_stride = 6\n")
     mix_file = _write(rec / "tiny.toml", f'''
@@ -62,7 +62,7 @@ domain = "simsfm"
 kind = "sfm"
 recipe = "sfm.toml"
 input = "sim/video.mp4"
-options = {{ camera = "{root / 'sim' / 'K.txt'}" }}
+options = {{ intrinsics.camera = "{root / 'sim' / 'K.txt'}" }}
 
 [[sources]]
 domain = "sinus"
@@ -112,7 +112,8 @@ def test_build_mix_builds_every_source_and_names_the_missing_one(mix):
     assert man["simdepth"]["label_types"] == ["depth"] and man["simsfm"]["label_types"] == ["sfm"]
     # the recipe's settings, the mix's max_gap over them, the source's options over both
     assert man["simdepth"]["config"]["max_gap"] == 6 and man["simdepth"]["config"]["points_per_pair"] == 200
-    assert man["simsfm"]["config"]["max_gap"] == 6 and man["simsfm"]["config"]["camera"].endswith("K.txt")
+    sfm_cfg = man["simsfm"]["config"]  # the mix's max_gap and the source's options, in the nested config
+    assert sfm_cfg["labels"]["max_gap"] == 6 and sfm_cfg["intrinsics"]["camera"].endswith("K.txt")
     assert (out / "clips" / "simsfm" / "clips.json").is_file()
     assert man["synthetic"]["totals"]["clips"] == 4  # every 6th of the 24 clip frames
     if HAVE_IMPORTER:

@@ -13,8 +13,10 @@ import h5py
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.errors import InputError
 from endomix.executors import ExecutorConfig
+from endomix.features.config import MatchingConfig
 from endomix.features.keypoints import cell_ids, merge_dense_matches, unique_one_to_one
 from endomix.features.types import MatchResult
 from endomix.labels.sfm.config import SfmConfig
@@ -51,7 +53,7 @@ def _bladder(bladder_frames: list[Path], size: int | None = None) -> tuple[list[
     return frames, mask
 
 
-SIFT = SfmConfig(matcher="sift", max_gap=10, seed=0)
+SIFT = override(SfmConfig(seed=0), {"matching.matcher": "sift", "labels.max_gap": 10})
 
 
 # ---------------------------------------------------------------- real frames
@@ -77,7 +79,7 @@ def test_bladder_sift_registers_and_labels_pass_ransac(tmp_path, bladder_frames,
     progress = [r.getMessage() for r in caplog.records if r.getMessage().startswith("SfM mapping:")]
     assert progress and progress[-1].endswith(f"of {len(frames)} frames registered"), progress
     assert q["points3D"] >= 200 and q["mean_reprojection_error"] < 1.5, q
-    assert len(res.labels.pairs) >= 20 and q["corr_per_pair_min"] >= SIFT.min_corr_per_pair
+    assert len(res.labels.pairs) >= 20 and q["corr_per_pair_min"] >= SIFT.labels.min_corr_per_pair
     assert (tmp_path / "colmap" / "points3D.bin").is_file()
     cam = res.record.provenance["camera"]
     K = res.model.K
@@ -121,7 +123,7 @@ def test_simulated_clip_labels_match_ground_truth(tmp_path):
     frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in paths]
     mask = cv2.imread(str(sim / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
     clip = make_clip(tmp_path / "sim_c0000", frames, mask, "sim_c0000")
-    res = reconstruct_clip(clip, SfmConfig(matcher="sift", max_gap=20), seed=0)
+    res = reconstruct_clip(clip, override(SIFT, {"labels.max_gap": 20}), seed=0)
     assert res.record.quality["registered_frames"] >= 20, res.record.quality
     K = np.loadtxt(sim / "K.txt")
     depth = np.load(sim / "depth.npy")
@@ -146,8 +148,6 @@ def test_mapping_retries_from_another_focal_when_few_frames_register(tmp_path):
     """A focal guess far above the truth (simulator: f = 54 px at 160 px, guess 2 x 160) makes the
     mapper diverge; the retry from a wide-angle guess registers the clip, deterministically."""
     pytest.importorskip("endomix.simulate.api")
-    from dataclasses import replace
-
     from endomix.features.matchers import make_matcher, match_clip
     from endomix.labels.sfm.colmap import mapping_focal_factors, parse_camera, reconstruct
     from endomix.simulate.api import simulate
@@ -157,26 +157,28 @@ def test_mapping_retries_from_another_focal_when_few_frames_register(tmp_path):
     simulate(sim, SimulateConfig(frames=24, size=160, seed=1, video=False), threads=1)
     frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in sorted((sim / "frames").glob("*.png"))]
     mask = cv2.imread(str(sim / "fov_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
-    cfg = SfmConfig(matcher="sift", max_gap=20, init_focal_factor=2.0, retry_focal_factors=(0.35,))
-    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames),
-                       sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap), cfg.cell_px,
-                       cfg.mask_erode_px)
+    cfg = override(SIFT, {"labels.max_gap": 20, "mapping.init_focal_factor": 2.0,
+                          "mapping.retry_focal_factors": (0.35,)})
+    mcfg = cfg.mapping
+    graph = match_clip(make_matcher(cfg.matching, "cpu"), frames, [mask] * len(frames),
+                       sfm_pairs(len(frames), cfg.pairs.window, cfg.pairs.long_gaps, cfg.labels.max_gap),
+                       cfg.matching.cell_px, cfg.mask_erode_px)
     ids, cam = np.arange(len(frames)), parse_camera("SIMPLE_RADIAL", 160, 160)
-    once = reconstruct(graph, ids, 160, 160, cam, replace(cfg, retry_focal_factors=()), seed=0)
+    once = reconstruct(graph, ids, 160, 160, cam, override(mcfg, {"retry_focal_factors": ()}), seed=0)
     assert once.mapping_attempts == 1 and len(once.frame_ids) < 12, len(once.frame_ids)
-    m = reconstruct(graph, ids, 160, 160, cam, cfg, seed=0)
+    m = reconstruct(graph, ids, 160, 160, cam, mcfg, seed=0)
     assert m.mapping_attempts == 2 and m.init_focal_factor == 0.35
     assert len(m.frame_ids) >= 22, len(m.frame_ids)
     assert m.mean_reprojection_error < 1.0
     # The retry reuses the database with only the camera changed: the same model as starting there.
-    direct = reconstruct(graph, ids, 160, 160, cam, replace(cfg, init_focal_factor=0.35), seed=0)
+    direct = reconstruct(graph, ids, 160, 160, cam, override(mcfg, {"init_focal_factor": 0.35}), seed=0)
     assert direct.mapping_attempts == 1
     np.testing.assert_array_equal(direct.frame_ids, m.frame_ids)
     np.testing.assert_allclose(direct.cam_from_world, m.cam_from_world, atol=1e-9)
-    assert mapping_focal_factors(cfg, fixed_intrinsics=True) == (0.0,)
-    assert mapping_focal_factors(replace(cfg, retry_focal_factors=(2.0, 0.6, 0.6)), False) == (2.0, 0.6)
-    with pytest.raises(InputError, match="retry_focal_factors"):
-        replace(cfg, retry_focal_factors=(0.0,)).validate()
+    assert mapping_focal_factors(mcfg, fixed_intrinsics=True) == (0.0,)
+    assert mapping_focal_factors(override(mcfg, {"retry_focal_factors": (2.0, 0.6, 0.6)}), False) == (2.0, 0.6)
+    with pytest.raises(InputError, match="mapping.retry_focal_factors"):
+        override(cfg, {"mapping.retry_focal_factors": (0.0,)}).validate()
 
 
 # ---------------------------------------------------------------- dataset builds
@@ -223,7 +225,7 @@ def test_build_writes_sfm_shards_and_reports_failures(local_build):
         assert g.attrs["camera_model"] == prov["camera"]["model"]
         assert prov["camera"]["model"] in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE")
         np.testing.assert_allclose(g["distortion"][()], np.tile(prov["camera"]["dist"], (len(g["frames"]), 1)))
-        assert prov["matcher"] == "sift" and prov["options"]["max_gap"] == 10
+        assert prov["matcher"] == "sift" and prov["options"]["labels"]["max_gap"] == 10
         assert len(prov["source_frame_indices"]) == len(g["frames"])
     assert (out / "colmap" / "bladder_c0000" / "images.bin").is_file()
     assert not (out / "colmap" / "noise_c0000").exists()
@@ -428,7 +430,7 @@ def test_affine_check_flags_points_with_a_wrong_depth():
     sure = np.abs(err - 1.5) > 1e-6  # labels on the threshold itself may go either way
     np.testing.assert_array_equal(affine_outliers(xs, warped, k=10, px=1.5)[sure], (err > 1.5)[sure])
     with pytest.raises(InputError):
-        SfmConfig(affine_check_k=2).validate()
+        override(SfmConfig(), {"labels.affine_check_k": 2}).validate()
 
 
 def test_visibility_rule_uses_neighbouring_frames():
@@ -494,7 +496,7 @@ def test_endomatcher_is_registered_by_the_cli():
     from endomix.features.matchers import make_matcher
 
     with pytest.raises(InputError, match="--checkpoint"):
-        make_matcher(SfmConfig(matcher="endomatcher"))
+        make_matcher(MatchingConfig(matcher="endomatcher"))
 
 
 def test_labels_package_does_not_import_matcher():
@@ -506,8 +508,8 @@ def test_labels_package_does_not_import_matcher():
     code = ("import sys, endomix.features.matchers, endomix.labels.sfm.build\n"
             "from endomix.errors import InputError\n"
             "from endomix.features.matchers import make_matcher\n"
-            "from endomix.labels.sfm.config import SfmConfig\n"
-            "try:\n    make_matcher(SfmConfig(matcher='endomatcher', weights='x.pt'))\n"
+            "from endomix.features.config import MatchingConfig\n"
+            "try:\n    make_matcher(MatchingConfig(matcher='endomatcher', weights='x.pt'))\n"
             "except InputError as e:\n    assert 'endomix.cli' in str(e), e\n"
             "else:\n    raise SystemExit('endomatcher built without the CLI registering it')\n"
             "print(sorted(m for m in sys.modules if m == 'matcher' or m.startswith('matcher.')))")

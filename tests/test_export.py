@@ -94,6 +94,7 @@ FIRST, STEP = 100, 2  # the clip's source frame numbers: 100, 102, ... (a video 
 def sfm_dataset(tmp_path_factory):
     """24 simulated frames at 128 px, SIFT-seeded SfM with the simulator's K held fixed (a pinhole
     camera), the seed cache kept: (dataset, clip folder, simulation folder)."""
+    from endomix.config import override
     from endomix.labels.sfm.build import build_sfm
     from endomix.labels.sfm.config import SfmConfig
     from endomix.simulate.api import simulate
@@ -115,8 +116,8 @@ def sfm_dataset(tmp_path_factory):
             "timestamps_s": [(FIRST + STEP * i) / 60 for i in range(n)],
             "source_frame_indices": [FIRST + STEP * i for i in range(n)], "fov": {"method": "test"}}
     (clip / "clip.json").write_text(json.dumps(meta))
-    cfg = SfmConfig(matcher="sift", camera=str(sim / "K.txt"), refine_tracks=False, complete_tracks=False,
-                    domain="sim", seed=0)
+    cfg = override(SfmConfig(refine_tracks=False, complete_tracks=False, domain="sim", seed=0),
+                   {"matching.matcher": "sift", "intrinsics.camera": str(sim / "K.txt")})
     build_sfm([clip], root / "sfm", cfg, keep_cache=True)
     return root / "sfm", clip, sim
 
@@ -320,6 +321,7 @@ def test_ddl_round_trip_through_the_importer_gives_the_same_labels(sfm_dataset, 
     except ImportError:
         pytest.skip("the SfM model importer (endomix.labels.sfm.model_io / from_model, `build-sfm --from-model`) "
                     "is on branch `import`, not merged here")
+    from endomix.config import override
     from endomix.labels.sfm.config import SfmConfig
     from endomix.labels.sfm.export import export_dataset
 
@@ -339,8 +341,8 @@ def test_ddl_round_trip_through_the_importer_gives_the_same_labels(sfm_dataset, 
     o0, o1 = ours.track_offsets, m.track_offsets
     for p in range(len(ours.points3D)):
         assert sorted(set(ours.track_frames[o0[p]:o0[p + 1]].tolist())) == m.track_frames[o1[p]:o1[p + 1]].tolist()
-    cfg = SfmConfig(matcher="sift", camera=str(sim / "K.txt"), refine_tracks=False, complete_tracks=False,
-                    domain="sim", seed=0)
+    cfg = override(SfmConfig(refine_tracks=False, complete_tracks=False, domain="sim", seed=0),
+                   {"matching.matcher": "sift", "intrinsics.camera": str(sim / "K.txt")})
     build_from_models([folder], tmp_path / "rt", cfg)
     p0, c0 = _labels(dataset)
     p1, c1 = _labels(tmp_path / "rt")

@@ -3,14 +3,13 @@ clip, and the self-audit's flag for a focal they do not support."""
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.labels.sfm.config import SfmConfig
 from endomix.report.audit import focal_check_flag
 
@@ -18,17 +17,20 @@ SINUS = "sinus-liu/bag_1/_start_004259_end_004629_stride_25_segment_13"
 SINUS_F = 677.171  # the authors' reference focal at 1920 px
 
 
-def _stage(frames, mask, cfg):
+def _check(frames, mask, cfg) -> dict:
+    """The focal check of a clip, seed-matched as build-sfm matches it (dense long gaps)."""
     from endomix.features.matchers import make_matcher, match_clip
-    from endomix.labels.sfm.build import SeedStage
-    from endomix.labels.sfm.intrinsics import focal_prior
-    from endomix.labels.sfm.pairs import sfm_pairs
+    from endomix.labels.sfm.intrinsics import focal_check
+    from endomix.labels.sfm.seed import seed_pairs
 
-    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap)
-    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
-                       cfg.mask_erode_px)
-    return SeedStage(SimpleNamespace(clip_id="test"), cfg, cfg.matcher, "", "cpu", frames, mask,
-                     focal_prior(mask, cfg.fov_deg), pairs, None, graph, None, {})
+    graph = match_clip(make_matcher(cfg.matching, "cpu"), frames, [mask] * len(frames), seed_pairs(cfg, len(frames)),
+                       cfg.matching.cell_px, cfg.mask_erode_px)
+    need = cfg.mapping.need(len(frames))
+    return focal_check(graph, frames, need, cfg.intrinsics.focal_check, cfg.mapping, 0, "test")
+
+
+SIFT_CHECK = override(SfmConfig(), {"matching.matcher": "sift", "labels.max_gap": 20,
+                                    "intrinsics.focal_check.factors": (1.2, 0.6, 0.35)})
 
 
 def test_focal_check_flag_says_why():
@@ -40,17 +42,14 @@ def test_focal_check_flag_says_why():
     assert focal_check_flag(100.0, bad).startswith("focal not determined by the clip")
     none = {**ok, "determined": False, "focals": [], "spread": None}
     assert "none mapped" in focal_check_flag(100.0, none)
-    with pytest.raises(Exception, match="focal_check_max_spread"):
-        SfmConfig(focal_check_max_spread=0.0).validate()
+    with pytest.raises(Exception, match="intrinsics.focal_check.max_spread"):
+        override(SfmConfig(), {"intrinsics.focal_check.max_spread": 0.0}).validate()
 
 
 def test_focal_check_on_a_simulated_clip_flags_a_wrong_focal(sim24):
-    from endomix.labels.sfm.build import focal_check
-
     sim, frames, mask = sim24
     f_true = float(np.loadtxt(sim / "K.txt")[0, 0])
-    p = _stage(frames, mask, SfmConfig(matcher="sift", max_gap=20, focal_check_factors=(1.2, 0.6, 0.35)))
-    chk = focal_check(p, 0)
+    chk = _check(frames, mask, SIFT_CHECK)
     # independent starts agree on this clip, near the truth
     assert chk["determined"] and len(chk["focals"]) >= 2, chk
     assert abs(chk["median"] / f_true - 1) < 0.05, chk
@@ -62,8 +61,6 @@ def test_focal_check_on_a_simulated_clip_flags_a_wrong_focal(sim24):
 def test_focal_check_on_the_real_sinus_clip(shared_data: Path):
     """35 real frames at 240 px with the dataset's mask: a wrong focal is flagged (the clip either does
     not determine its focal, which is flagged too, or determines one far from the wrong one)."""
-    from endomix.labels.sfm.build import focal_check
-
     d = shared_data / SINUS
     if not d.is_dir():
         pytest.skip("sinus sample not present")
@@ -72,8 +69,7 @@ def test_focal_check_on_the_real_sinus_clip(shared_data: Path):
               for p in sorted(d.glob("0*.jpg"))]
     mask = cv2.resize(cv2.imread(str(d / "undistorted_mask.bmp"), cv2.IMREAD_GRAYSCALE), (w, h),
                       interpolation=cv2.INTER_NEAREST) > 127
-    cfg = replace(SfmConfig(matcher="sift", max_gap=20), focal_check_factors=(1.2, 0.6, 0.35))
-    chk = focal_check(_stage(frames, mask, cfg), 0)
+    chk = _check(frames, mask, SIFT_CHECK)
     f_ref = SINUS_F * w / 1920
     for wrong in (0.6 * f_ref, 1.5 * f_ref):
         assert focal_check_flag(wrong, chk), (wrong, chk)

@@ -54,6 +54,7 @@ def test_clip_keeps_file_name_frame_numbers(tmp_path):
 
 def test_build_sfm_takes_an_image_folder_directly(tmp_path, bladder_frames):
     """The 11 real bladder frames (numbers 0000-0151) plus a mask.bmp, given to build-sfm as a folder."""
+    from endomix.config import override
     from endomix.labels.sfm.build import build_sfm
     from endomix.labels.sfm.config import SfmConfig
     from endomix.report.stats import dataset_stats
@@ -63,7 +64,8 @@ def test_build_sfm_takes_an_image_folder_directly(tmp_path, bladder_frames):
     for p in bladder_frames:
         os.symlink(p, folder / p.name)
     _write(folder / "mask.bmp", np.full((350, 350), 255, np.uint8))
-    man = build_sfm([folder], tmp_path / "ds", SfmConfig(matcher="sift", max_gap=10, seed=0))
+    cfg = override(SfmConfig(seed=0), {"matching.matcher": "sift", "labels.max_gap": 10})
+    man = build_sfm([folder], tmp_path / "ds", cfg)
     assert man["totals"]["clips"] == 1 and not man["failures"]
     meta = json.loads((tmp_path / "ds" / "clips" / "bladder_c0000" / "clip.json").read_text())
     assert meta["n_frames"] == 11 and meta["source_frame_numbers"][-1] == 151

@@ -382,10 +382,11 @@ def test_train_recipe_numbers_must_be_finite_and_in_range(tmp_path, line, msg):
 
 
 @pytest.mark.parametrize("line, msg", [
-    ("affine_check_px = nan", "'affine_check_px' must be a finite number, got nan"),
-    ("occlusion_min_count = -2", "occlusion_min_count must be >= 1, got -2"),
-    ("ransac_confidence = inf", "must be a finite number, got inf"),
-    ("sift_ratio = 0.0", "sift_ratio must be > 0 and <= 1"),
+    ("labels.affine_check_px = nan", "'labels.affine_check_px' must be a finite number, got nan"),
+    ("labels.occlusion.min_count = -2", "labels.occlusion.min_count must be >= 1, got -2"),
+    ("labels.ransac_confidence = inf", "must be a finite number, got inf"),
+    ("matching.sift.ratio = 0.0", "matching.sift.ratio must be > 0 and <= 1"),
+    ("sift_ratio = 0.5", "sfm config: 'sift_ratio' moved to [build_sfm.matching.sift] ratio"),
 ])
 def test_sfm_recipe_numbers_must_be_finite_and_in_range(tmp_path, line, msg):
     from endomix.config import load_config
@@ -400,7 +401,7 @@ def test_sfm_recipe_numbers_must_be_finite_and_in_range(tmp_path, line, msg):
 
 def test_misspelled_table_and_non_utf8_recipe_are_refused(tmp_path):
     p = tmp_path / "s.toml"
-    p.write_text("[build_sfm]\nmax_gap = 10\n[build_sfmm]\nmax_gap = 5\n")
+    p.write_text("[build_sfm.labels]\nmax_gap = 10\n[build_sfmm]\nmax_gap = 5\n")
     res = CliRunner().invoke(app, ["build-sfm", str(tmp_path / "nothing"), "--out", str(tmp_path / "o"),
                                    "--config", str(p)])
     assert res.exit_code == 2 and error_lines(res.output) == [

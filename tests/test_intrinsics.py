@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import cv2
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.errors import InputError
 from endomix.ingest.fov import read_mask
 from endomix.labels.sfm.colmap import colmap_params, parse_camera
@@ -40,7 +40,7 @@ def test_focal_prior_from_field_of_view():
         with pytest.raises(InputError, match="MIN"):
             parse_fov_range(bad)
     with pytest.raises(InputError, match="field-of-view"):
-        SfmConfig(fov_deg=(90.0, 80.0)).validate()
+        override(SfmConfig(), {"intrinsics.fov_deg": (90.0, 80.0)}).validate()
 
 
 def test_check_intrinsics_names_each_reason():
@@ -100,28 +100,28 @@ def test_read_mask_resizes_same_aspect_and_refuses_others(tmp_path):
 def sim_graph(sim24):
     """The shared 24-frame 160 px simulated clip (true f = 54 px, FOV 110 deg), SIFT-matched once."""
     from endomix.features.matchers import make_matcher, match_clip
-    from endomix.labels.sfm.pairs import sfm_pairs
+    from endomix.labels.sfm.seed import seed_pairs
 
     sim, frames, mask = sim24
-    cfg = SfmConfig(matcher="sift", max_gap=20)
-    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames),
-                       sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap), cfg.cell_px,
-                       cfg.mask_erode_px)
+    cfg = override(SfmConfig(), {"matching.matcher": "sift", "labels.max_gap": 20})
+    graph = match_clip(make_matcher(cfg.matching, "cpu"), frames, [mask] * len(frames),
+                       seed_pairs(cfg, len(frames)), cfg.matching.cell_px, cfg.mask_erode_px)
     return sim, frames, mask, graph, cfg
 
 
 def test_out_of_range_focal_is_remapped_fixed_or_flagged(sim_graph):
-    from endomix.labels.sfm.build import trust_intrinsics
     from endomix.labels.sfm.colmap import reconstruct
+    from endomix.labels.sfm.intrinsics import trust_intrinsics
 
     sim, frames, mask, graph, cfg = sim_graph
     f_true = float(np.loadtxt(sim / "K.txt")[0, 0])
     cam = parse_camera("SIMPLE_RADIAL", 160, 160)
-    model = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, cfg, seed=0)
+    model = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, cfg.mapping, seed=0)
+    icfg, mcfg = cfg.intrinsics, cfg.mapping
     # SIMPLE_RADIAL trades focal against distortion on this pinhole camera: f 32% too long, k 0.42
     assert model.K[0, 0] / f_true - 1 > 0.2 and model.dist[0] > 0.3, (model.K[0, 0], model.dist)
     # the default prior sees the rim pushed outwards (pincushion) and re-maps with SIMPLE_PINHOLE
-    fixed, info = trust_intrinsics(model, graph, cam, focal_prior(mask, cfg.fov_deg), cfg, 0, 12, None)
+    fixed, info = trust_intrinsics(model, graph, cam, focal_prior(mask, icfg.fov_deg), icfg, mcfg, 0, 12, None)
     assert info["status"] == "remapped_pinhole" and not info["suspect"], info
     assert info["reasons"][0].startswith("distortion") and "outwards" in info["reasons"][0]
     # 56.6 px against 54.3 (4%), where SIMPLE_RADIAL was 32% off
@@ -130,18 +130,18 @@ def test_out_of_range_focal_is_remapped_fixed_or_flagged(sim_graph):
     # a prior of 100-105 deg (f 61.4-67.1 px) rejects f ~ 72 and the PINHOLE f ~ 53 too:
     # re-mapped with f fixed at 102.5 deg
     prior = focal_prior(mask, (100.0, 105.0))
-    fixed, info = trust_intrinsics(model, graph, cam, prior, cfg, 0, 12, None)
+    fixed, info = trust_intrinsics(model, graph, cam, prior, icfg, mcfg, 0, 12, None)
     assert info["status"] == "fixed_at_prior" and not info["suspect"], info
     assert info["reasons"][0].startswith("focal") and info["reasons"][-1].startswith("remapped_pinhole: focal")
     assert abs(fixed.K[0, 0] - prior.f_centre) < 1e-9 and fixed.camera_model == "PINHOLE"
     assert abs(fixed.K[0, 2] - 79.5) < 1e-9  # the image centre in our convention, not COLMAP's 80
     assert len(fixed.frame_ids) >= 12
     # "flag" keeps the self-calibrated model and says why it is not trusted
-    kept, info = trust_intrinsics(model, graph, cam, prior, replace(cfg, intrinsics_policy="flag"), 0, 12, None)
+    kept, info = trust_intrinsics(model, graph, cam, prior, override(icfg, {"policy": "flag"}), mcfg, 0, 12, None)
     assert kept is model and info["status"] == "suspect" and info["suspect"]
     # known intrinsics are not second-guessed
     given = parse_camera(str(sim / "K.txt"), 160, 160)
-    _, info = trust_intrinsics(model, graph, given, prior, cfg, 0, 12, None)
+    _, info = trust_intrinsics(model, graph, given, prior, icfg, mcfg, 0, 12, None)
     assert info["status"] == "given"
 
 
@@ -153,7 +153,8 @@ def test_build_records_suspect_cameras_in_the_manifest_and_honours_mask(sim_grap
     sim, frames, mask, graph, cfg = sim_graph
     clip = make_clip(tmp_path / "clips" / "sim_c0000", frames, np.ones_like(mask), "sim_c0000")
     cv2.imwrite(str(tmp_path / "mask.png"), mask.astype(np.uint8) * 255)
-    cfg = replace(cfg, fov_deg=(100.0, 105.0), intrinsics_policy="flag", mask=str(tmp_path / "mask.png"))
+    cfg = override(cfg, {"intrinsics.fov_deg": (100.0, 105.0), "intrinsics.policy": "flag",
+                         "mask": str(tmp_path / "mask.png")})
     man = build_sfm([clip], tmp_path / "ds", cfg)
     assert man["suspect_clips"] == ["sim_c0000"]
     cam = man["intrinsics"]["sim_c0000"]

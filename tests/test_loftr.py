@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.errors import MissingDependencyError
 from endomix.executors import ExecutorConfig
 from endomix.features.loftr import LoftrMatcher, find_weights, load_loftr, weight_candidates
@@ -16,8 +17,10 @@ from endomix.labels.sfm.config import SfmConfig
 from tests.test_build_sfm import make_clip
 
 # Random weights give coarse scores below kornia's 0.2 threshold: accept every mutual match.
-RANDOM = SfmConfig(matcher="loftr", loftr_allow_random=True, loftr_download=False, loftr_min_conf=0.0,
-                   window=1, long_gaps=(), max_gap=3, min_corr_per_pair=8, seed=0)
+RANDOM = override(SfmConfig(seed=0), {"matching.matcher": "loftr", "matching.loftr.allow_random": True,
+                                       "matching.loftr.download": False, "matching.loftr.min_conf": 0.0,
+                                       "pairs.window": 1, "pairs.long_gaps": (), "labels.max_gap": 3,
+                                       "labels.min_corr_per_pair": 8})
 
 
 def _frames(bladder_frames: list[Path], n: int, size: int) -> tuple[list[np.ndarray], np.ndarray]:

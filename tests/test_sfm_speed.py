@@ -9,9 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.errors import InputError
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.pairs import sfm_pairs
+from endomix.labels.sfm.seed import seed_pairs
 
 
 def test_keyframe_pair_graph_keeps_the_window_and_thins_long_gaps():
@@ -25,8 +27,8 @@ def test_keyframe_pair_graph_keeps_the_window_and_thins_long_gaps():
     assert set(gap[gap > 3]) == {5, 10, 15, 20}
     assert len(sparse) == 3 * 40 - 6 + sum(len(range(0, 40 - g, 4)) for g in (5, 10, 15, 20))
     assert np.all(np.diff(sparse[:, 0] * 100 + sparse[:, 1]) > 0)  # sorted, unique
-    with pytest.raises(InputError, match="long_gap_step"):
-        SfmConfig(long_gap_step=0).validate()
+    with pytest.raises(InputError, match="pairs.long_gap_step"):
+        override(SfmConfig(), {"pairs.long_gap_step": 0}).validate()
 
 
 def test_batched_sift_matching_equals_opencv_bfmatcher(bladder_frames):
@@ -79,10 +81,10 @@ def sim_graph(sim24):
     from endomix.features.matchers import make_matcher, match_clip
 
     sim, frames, mask = sim24
-    cfg = SfmConfig(matcher="sift", max_gap=20, long_gap_step=3, init_focal_factor=0.35)
-    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
-    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
-                       cfg.mask_erode_px)
+    cfg = override(SfmConfig(), {"matching.matcher": "sift", "labels.max_gap": 20, "pairs.long_gap_step": 3,
+                                 "mapping.init_focal_factor": 0.35})
+    graph = match_clip(make_matcher(cfg.matching, "cpu"), frames, [mask] * len(frames), seed_pairs(cfg, len(frames)),
+                       cfg.matching.cell_px, cfg.mask_erode_px)
     return sim, frames, mask, cfg, graph
 
 
@@ -90,7 +92,7 @@ def _label_errors(sim, model, mask, cfg) -> tuple[np.ndarray, int]:
     from endomix.geometry import backproject, bilinear_sample, erode_mask, project, relative_pose, transform
     from endomix.labels.sfm.labels import label_model
 
-    lab = label_model(model, erode_mask(mask, cfg.mask_erode_px), cfg, seed=0)
+    lab = label_model(model, erode_mask(mask, cfg.mask_erode_px), cfg.labels, seed=0)
     K = np.loadtxt(sim / "K.txt")
     depth = np.load(sim / "depth.npy")
     T = np.load(sim / "cam_from_world.npy")
@@ -112,9 +114,10 @@ def test_fast_mapping_registers_and_labels_accurately(sim_graph, mapping):
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
 
     sim, frames, mask, cfg, graph = sim_graph
-    cfg = replace(cfg, **mapping)
+    cfg = replace(cfg, mapping=replace(cfg.mapping, **mapping))
     cfg.validate()
-    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160), cfg, 0)
+    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160),
+                        cfg.mapping, 0)
     assert len(model.frame_ids) >= 22, len(model.frame_ids)
     assert model.mean_reprojection_error < 1.0
     e, n_pairs = _label_errors(sim, model, mask, cfg)
@@ -130,14 +133,14 @@ def test_threaded_verification_and_labelling_give_the_same_bytes(sim_graph):
 
     sim, frames, mask, cfg, graph = sim_graph
     cam = parse_camera("SIMPLE_RADIAL", 160, 160)
-    one = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, replace(cfg, verify_threads=1), 0)
-    two = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, replace(cfg, verify_threads=2), 0)
+    one = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, replace(cfg.mapping, verify_threads=1), 0)
+    two = reconstruct(graph, np.arange(len(frames)), 160, 160, cam, replace(cfg.mapping, verify_threads=2), 0)
     np.testing.assert_array_equal(one.frame_ids, two.frame_ids)
     np.testing.assert_array_equal(one.cam_from_world, two.cam_from_world)
     np.testing.assert_array_equal(one.points3D, two.points3D)
     m = erode_mask(mask, cfg.mask_erode_px)
-    a = label_model(one, m, replace(cfg, label_threads=1), seed=3)
-    b = label_model(one, m, replace(cfg, label_threads=2), seed=3)
+    a = label_model(one, m, replace(cfg.labels, threads=1), seed=3)
+    b = label_model(one, m, replace(cfg.labels, threads=2), seed=3)
     assert len(a.pairs) > 100 and a.stats == b.stats
     np.testing.assert_array_equal(a.pairs, b.pairs)
     for ca, cb, qa, qb in zip(a.correspondences, b.correspondences, a.quality, b.quality, strict=True):

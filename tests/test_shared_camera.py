@@ -10,6 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.errors import InputError
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.shared_camera import candidates, combine, eligible, group_by_video, rank_key
@@ -47,8 +48,8 @@ def test_candidates_ranking_and_median_camera():
                         C("a2", "a.mp4", (96, 96))])
     assert [(x.video, x.size, x.clip_ids) for x in g] == [
         ("a.mp4", (160, 160), ("a0", "a1")), ("b.mp4", (160, 160), ("b0",)), ("a.mp4", (96, 96), ("a2",))]
-    with pytest.raises(InputError, match="shared_camera_clips"):
-        SfmConfig(shared_camera_clips=0).validate()
+    with pytest.raises(InputError, match="intrinsics.shared_camera.clips"):
+        override(SfmConfig(), {"intrinsics.shared_camera.clips": 0}).validate()
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +69,7 @@ def shared_build(three_clips, tmp_path_factory):
 
     clips, _ = three_clips
     out = tmp_path_factory.mktemp("shared_ds") / "ds"
-    cfg = SfmConfig(matcher="sift", max_gap=10, seed=0)
+    cfg = override(SfmConfig(seed=0), {"matching.matcher": "sift", "labels.max_gap": 10})
     return out, build_sfm(clips, out, cfg, keep_cache=True), cfg
 
 
@@ -155,6 +156,6 @@ def test_cli_per_clip_camera_keeps_a_camera_per_clip(bladder_frames, tmp_path):
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["shared_cameras"] == []
     man = json.loads((tmp_path / "d" / "manifest.json").read_text())
-    assert man["config"]["shared_camera"] is False and man["shared_cameras"] == []
+    assert man["config"]["intrinsics"]["shared_camera"]["enabled"] is False and man["shared_cameras"] == []
     assert {c["camera_source"] for c in man["intrinsics"].values()} == {"per_clip"}
     assert not (tmp_path / "d" / "camera").exists()  # nothing calibrated for sharing

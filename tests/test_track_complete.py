@@ -3,20 +3,19 @@ adds mark the right surface point, and the labels grow at long gaps at no cost i
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.errors import InputError
 from endomix.labels.sfm.config import SfmConfig
 
 
 def test_complete_settings_are_validated():
-    with pytest.raises(InputError, match="complete_window"):
-        SfmConfig(complete_window=0).validate()
-    with pytest.raises(InputError, match="complete_min_ncc"):
-        SfmConfig(complete_min_ncc=1.5).validate()
+    with pytest.raises(InputError, match="complete.window"):
+        override(SfmConfig(), {"complete.window": 0}).validate()
+    with pytest.raises(InputError, match="complete.min_ncc"):
+        override(SfmConfig(), {"complete.min_ncc": 1.5}).validate()
     SfmConfig(complete_tracks=False).validate()
 
 
@@ -48,23 +47,24 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
     from endomix.geometry import erode_mask
     from endomix.labels.sfm.colmap import parse_camera, reconstruct
     from endomix.labels.sfm.complete import CompleteSettings, complete_model, complete_tracks
-    from endomix.labels.sfm.pairs import sfm_pairs
     from endomix.labels.sfm.refine import RefineSettings, refine_model, scaled_patch
+    from endomix.labels.sfm.seed import seed_pairs
     from tests.test_sfm_speed import _label_errors
 
     sim, frames, mask = sim24
-    cfg = SfmConfig(matcher="sift", max_gap=20, long_gap_step=3, init_focal_factor=0.35)
-    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
-    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
-                       cfg.mask_erode_px)
-    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160), cfg, 0)
+    cfg = override(SfmConfig(), {"matching.matcher": "sift", "labels.max_gap": 20, "pairs.long_gap_step": 3,
+                                 "mapping.init_focal_factor": 0.35})
+    graph = match_clip(make_matcher(cfg.matching, "cpu"), frames, [mask] * len(frames), seed_pairs(cfg, len(frames)),
+                       cfg.matching.cell_px, cfg.mask_erode_px)
+    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160),
+                        cfg.mapping, 0)
     eroded = erode_mask(mask, cfg.mask_erode_px)
-    refined, _ = refine_model(model, frames, eroded, cfg, False)
+    refined, _ = refine_model(model, frames, eroded, cfg.refine, False)
     by_frame = {int(f): frames[int(f)] for f in refined.frame_ids}
-    runs = [complete_tracks(refined, by_frame, eroded, cfg, CompleteSettings(
-        window=cfg.complete_window, align=RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, 160),
-                                                         max_shift_px=cfg.complete_max_shift_px,
-                                                         min_ncc=cfg.complete_min_ncc, threads=t)))
+    c = cfg.complete
+    runs = [complete_tracks(refined, by_frame, eroded, cfg.labels, CompleteSettings(
+        window=c.window, align=RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160),
+                                              max_shift_px=c.max_shift_px, min_ncc=c.min_ncc, threads=t)))
             for t in (1, 2)]
     one, two = runs
     assert np.array_equal(one.model.track_xy, two.model.track_xy)
@@ -88,11 +88,11 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
     assert len(e_new) > 500, len(e_new)
     # measured: median 0.32 px, 98.5% within 3 px
     assert np.median(e_new) < 0.5 and np.mean(e_new <= 3) > 0.97, (np.median(e_new), np.mean(e_new <= 3))
-    completed, stats = complete_model(refined, frames, eroded, cfg, False)
+    completed, stats = complete_model(refined, frames, eroded, cfg.complete, cfg.refine, cfg.labels, False)
     assert stats["observations_kept"] > stats["observations_before"], stats
     assert len(completed.frame_ids) == len(refined.frame_ids)
     # before: refinement alone with the label checks it had (sfm_fast.toml); after: the defaults
-    before = replace(cfg, affine_check_px=1.5, occlusion_min_count=2)
+    before = override(cfg, {"labels.affine_check_px": 1.5, "labels.occlusion.min_count": 2})
     e0, _ = _label_errors(sim, refined, mask, before)
     e1, _ = _label_errors(sim, completed, mask, cfg)
     long0, long1 = _long_gap_labels(refined, eroded, before), _long_gap_labels(completed, eroded, cfg)
@@ -105,6 +105,6 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
 def _long_gap_labels(model, eroded, cfg, min_gap: int = 10) -> int:
     from endomix.labels.sfm.labels import label_model
 
-    lab = label_model(model, eroded, cfg, seed=0)
+    lab = label_model(model, eroded, cfg.labels, seed=0)
     gaps = model.frame_ids[lab.pairs[:, 1]] - model.frame_ids[lab.pairs[:, 0]]
     return int(sum(len(c) for c, g in zip(lab.correspondences, gaps, strict=True) if g >= min_gap))

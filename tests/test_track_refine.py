@@ -3,12 +3,11 @@ the simulator the refined tracks mark the same surface point and give more accur
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import cv2
 import numpy as np
 import pytest
 
+from endomix.config import override
 from endomix.errors import InputError
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.refine import RefineSettings, align_patch
@@ -45,12 +44,12 @@ def test_align_patch_recovers_a_known_affine_warp_and_lighting_change():
 
 
 def test_refine_settings_are_validated():
-    with pytest.raises(InputError, match="refine_patch_px"):
-        SfmConfig(refine_patch_px=16).validate()
-    with pytest.raises(InputError, match="refine_min_ncc"):
-        SfmConfig(refine_min_ncc=2.0).validate()
+    with pytest.raises(InputError, match="refine.patch_px"):
+        override(SfmConfig(), {"refine.patch_px": 16}).validate()
+    with pytest.raises(InputError, match="refine.min_ncc"):
+        override(SfmConfig(), {"refine.min_ncc": 2.0}).validate()
     SfmConfig(refine_tracks=True).validate()
-    assert replace(SfmConfig(), refine_tracks=True).refine_patch_px % 2 == 1
+    assert SfmConfig().refine.patch_px % 2 == 1
     from endomix.labels.sfm.refine import scaled_patch
 
     assert scaled_patch(17, 384) == 17 and scaled_patch(17, 160) == 11 and scaled_patch(17, 768) == 35
@@ -86,25 +85,26 @@ def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24, tmp_pat
     from endomix.features.matchers import make_matcher, match_clip
     from endomix.geometry import erode_mask
     from endomix.labels.sfm.colmap import load_model, parse_camera, reconstruct
-    from endomix.labels.sfm.pairs import sfm_pairs
     from endomix.labels.sfm.refine import refine_model
+    from endomix.labels.sfm.seed import seed_pairs
     from tests.test_sfm_speed import _label_errors
 
     sim, frames, mask = sim24
     # the default patch (17 px at 384 px) is 11 px on this 160 px clip (scaled_patch)
-    cfg = SfmConfig(matcher="sift", max_gap=20, long_gap_step=3, init_focal_factor=0.35, refine_tracks=True)
-    pairs = sfm_pairs(len(frames), cfg.window, cfg.long_gaps, cfg.max_gap, cfg.long_gap_step)
-    graph = match_clip(make_matcher(cfg, "cpu"), frames, [mask] * len(frames), pairs, cfg.cell_px,
-                       cfg.mask_erode_px)
-    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160), cfg, 0)
-    refined, stats = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg, False, tmp_path)
-    # alignments run in cfg.label_threads (2) threads: one thread gives the same observations
+    cfg = override(SfmConfig(refine_tracks=True), {"matching.matcher": "sift", "labels.max_gap": 20,
+                                                   "pairs.long_gap_step": 3, "mapping.init_focal_factor": 0.35})
+    graph = match_clip(make_matcher(cfg.matching, "cpu"), frames, [mask] * len(frames), seed_pairs(cfg, len(frames)),
+                       cfg.matching.cell_px, cfg.mask_erode_px)
+    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160),
+                        cfg.mapping, 0)
+    refined, stats = refine_model(model, frames, erode_mask(mask, cfg.mask_erode_px), cfg.refine, False, tmp_path)
+    # alignments run in labels.threads (2) threads: one thread gives the same observations
     from endomix.labels.sfm.refine import RefineSettings, refine_tracks, scaled_patch
 
     one = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, erode_mask(mask, cfg.mask_erode_px),
-                        RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, 160), threads=1))
+                        RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160), threads=1))
     two = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, erode_mask(mask, cfg.mask_erode_px),
-                        RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, 160), threads=2))
+                        RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160), threads=2))
     assert np.array_equal(one.xy, two.xy) and np.array_equal(one.aligned, two.aligned)
     assert one.stats["refined"] == stats["refined"]
     # the export is the adjusted model (what re-labelling from DATASET/colmap/<clip> reads)

@@ -82,7 +82,7 @@ for _name in _COMMAND_MODULES:
     importlib.import_module(f"endomix.cli.{_name}").register(app)
 
 
-def _endomatcher_seed(cfg):
+def _endomatcher_seed(cfg, device: str):
     """build-sfm's ``--matcher endomatcher``: the trained model from matcher/, imported only when asked for."""
     from endomix.errors import InputError
 
@@ -91,7 +91,7 @@ def _endomatcher_seed(cfg):
     except ImportError:
         raise InputError("the endomatcher matcher needs a trained checkpoint and is provided by "
                          "matcher.inference, which this install lacks; use --matcher loftr or sift") from None
-    return seed_matcher(cfg)
+    return seed_matcher(cfg, device)
 
 
 def register_seed_matchers() -> None:

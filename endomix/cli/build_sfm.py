@@ -77,6 +77,18 @@ def model_file(matcher: str | None, checkpoint: str | None, weights: str | None)
     return checkpoint if checkpoint is not None else weights
 
 
+# each flag of `endomix build-sfm` and the field of the nested config it overrides
+FLAG_FIELDS = {"matcher": "matching.matcher", "weights": "matching.weights", "max_gap": "labels.max_gap",
+               "camera": "intrinsics.camera", "domain": "domain", "seed": "seed", "device": "device",
+               "fov_deg": "intrinsics.fov_deg", "mask": "mask", "shared_camera": "intrinsics.shared_camera.enabled",
+               "refine_tracks": "refine_tracks", "complete_tracks": "complete_tracks"}
+
+
+def sfm_overrides(**flags) -> dict:
+    """The flags' values (``None``: not passed) as overrides of their fields (``load_config``'s dotted keys)."""
+    return {FLAG_FIELDS[k]: v for k, v in flags.items()}
+
+
 def _report_imported(man: dict, out: Path, json_out: bool) -> None:
     rows = [{"clip": s["file"], "pairs": s["pairs"], "correspondences": s["correspondences"],
              "failed": len(s["failures"])} for s in man["shards"]]
@@ -162,15 +174,12 @@ def register(app: typer.Typer) -> None:
             section = None
             if config is not None and "build_sfm" in read_toml(config):
                 section = "build_sfm"
-            cfg = load_config(SfmConfig, config, {
-                "matcher": matcher, "weights": model_file(matcher, checkpoint, weights), "max_gap": max_gap,
-                "camera": camera,
-                "domain": domain, "seed": seed, "device": device,
-                "fov_deg": parse_fov_range(fov_deg) if fov_deg is not None else None,
-                "mask": str(mask.resolve()) if mask is not None else None,
-                "shared_camera": shared_camera, "refine_tracks": refine_tracks,
-                "complete_tracks": complete_tracks,
-            }, section=section)
+            cfg = load_config(SfmConfig, config, sfm_overrides(
+                matcher=matcher, weights=model_file(matcher, checkpoint, weights), max_gap=max_gap, camera=camera,
+                domain=domain, seed=seed, device=device,
+                fov_deg=parse_fov_range(fov_deg) if fov_deg is not None else None,
+                mask=str(mask.resolve()) if mask is not None else None, shared_camera=shared_camera,
+                refine_tracks=refine_tracks, complete_tracks=complete_tracks), section=section)
             ex = ExecutorConfig(kind=executor, workers=workers,  # type: ignore[arg-type]
                                 ray_address=ray_address, pipeline=pipeline)
             if from_model:

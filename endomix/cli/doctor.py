@@ -22,9 +22,9 @@ def _version(name: str) -> str | None:
 
 def matcher_checks(weights: str | None, cuda: bool) -> list[dict[str, Any]]:
     """One row per seed matcher's weights (endomix.weights), then whether the default matcher can run."""
+    from endomix.features.config import MatchingConfig
     from endomix.features.matchers import choose_matcher
     from endomix.features.usable import unusable
-    from endomix.labels.sfm.config import SfmConfig
     from endomix.weights import WEIGHT_FILES, describe
 
     rows: list[dict[str, Any]] = [{"check": "sift", "ok": True, "value": "built in (OpenCV)", "advice": ""}]
@@ -37,7 +37,7 @@ def matcher_checks(weights: str | None, cuda: bool) -> list[dict[str, Any]]:
                      else ""})
     rows.append({"check": "endomatcher weights", "ok": True, "value": "a checkpoint from `endomix train`, passed "
                  "with --weights", "advice": ""})
-    default = SfmConfig()
+    default = MatchingConfig()  # build-sfm's default [build_sfm.matching]
     chosen, reason = choose_matcher(default, "cuda" if cuda else "cpu")
     needs = chosen.matcher.split("+")[-1]  # a sift+<learned> hybrid needs the learned weights
     ok = found.get(needs, False)

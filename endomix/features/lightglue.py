@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.features.config import LightGlueConfig
 from endomix.features.types import Features, KeypointGraph, MatchResult
 from endomix.geometry import erode_mask, inside_mask, scale_points
 from endomix.weights import resolve
@@ -127,7 +128,7 @@ class LightGlueMatcher:
         if features not in FEATURES:
             raise InputError(f"unknown features {features!r}; use one of {', '.join(FEATURES)}")
         if max_keypoints < 8:
-            raise InputError(f"lightglue_max_keypoints must be >= 8, got {max_keypoints}")
+            raise InputError(f"matching.lightglue.max_keypoints must be >= 8, got {max_keypoints}")
         self.features = features
         self.name = f"{features}-lightglue"
         files = resolve(self.name, weights)
@@ -150,12 +151,11 @@ class LightGlueMatcher:
         log.info("%s weights (%s): %s", self.name, files.source, ", ".join(self.weights_files.values()))
 
     @classmethod
-    def from_config(cls, cfg, device: str = "cpu") -> LightGlueMatcher:
-        """Build from an :class:`~endomix.labels.sfm.config.SfmConfig` (``cfg.matcher`` names the features)."""
-        features = cfg.matcher.split("-")[0]
-        return cls(features, cfg.weights, device, cfg.lightglue_max_keypoints, cfg.lightglue_detection_threshold,
-                   cfg.lightglue_filter_threshold, cfg.lightglue_depth_confidence, cfg.lightglue_width_confidence,
-                   cfg.lightglue_max_side, cfg.mask_erode_px, cfg.lightglue_batch)
+    def from_config(cls, features: str, cfg: LightGlueConfig, weights: str | None = None, device: str = "cpu",
+                    erode_px: int = 4) -> LightGlueMatcher:
+        """Build from the ``matching.lightglue`` table; ``features`` is ``disk`` or ``aliked``."""
+        return cls(features, weights, device, cfg.max_keypoints, cfg.detection_threshold, cfg.filter_threshold,
+                   cfg.depth_confidence, cfg.width_confidence, cfg.max_side, erode_px, cfg.batch)
 
     # ---------------------------------------------------------------- detection
 

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from endomix.errors import InputError, MissingDependencyError
+from endomix.features.config import LoftrConfig
 from endomix.features.device import resolve_device
 from endomix.features.types import MatchResult
 from endomix.geometry import scale_points
@@ -101,7 +102,7 @@ def load_loftr(weights: str | None = None, allow_random: bool = False, download:
         log.info("LoFTR weights: %s", path)
         return model.eval()
     if allow_random:
-        log.warning("LoFTR IS RUNNING WITH RANDOM WEIGHTS (loftr_allow_random): matches are meaningless; "
+        log.warning("LoFTR IS RUNNING WITH RANDOM WEIGHTS (matching.loftr.allow_random): matches are meaningless; "
                     "use this for tests and speed benchmarks only")
         _random_init(model, seed)
         return model.eval()
@@ -134,11 +135,11 @@ class LoftrMatcher:
         self.max_side = max_side
 
     @classmethod
-    def from_config(cls, cfg, device: str = "cpu") -> LoftrMatcher:
-        """Build from an :class:`~endomix.labels.sfm.config.SfmConfig`."""
-        model = load_loftr(cfg.weights, cfg.loftr_allow_random, cfg.loftr_download, cfg.loftr_min_conf,
-                           cfg.seed)
-        return cls(model, device, cfg.loftr_batch, cfg.loftr_both_directions, cfg.loftr_max_side)
+    def from_config(cls, cfg: LoftrConfig, weights: str | None = None, device: str = "cpu",
+                    seed: int = 0) -> LoftrMatcher:
+        """Build from the ``matching.loftr`` table (``seed``: random weights, ``allow_random`` only)."""
+        model = load_loftr(weights, cfg.allow_random, cfg.download, cfg.min_conf, seed)
+        return cls(model, device, cfg.batch, cfg.both_directions, cfg.max_side)
 
     def _size(self, h: int, w: int) -> tuple[int, int]:
         s = min(1.0, self.max_side / max(h, w))

@@ -12,26 +12,26 @@ LightGlue (``lightglue.py``) have native keypoints and build the
 name registered with :func:`register_matcher` (``endomatcher``: the CLI layer, ``endomix.cli``,
 registers it at start-up, so this package never imports the model code in ``matcher/``).
 ``choose_matcher`` resolves the default ``auto`` for the device at hand (docs/sfm.md, "Choosing the
-seed"). ``cfg`` is an :class:`~endomix.labels.sfm.config.SfmConfig` (read by attribute only).
+seed"). ``cfg`` is the ``matching`` table, :class:`~endomix.features.config.MatchingConfig`.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.features.config import HYBRID_MATCHERS, LIGHTGLUE_MATCHERS, MatchingConfig
 from endomix.features.sift import SiftMatcher
 from endomix.features.types import DenseMatcher, KeypointGraph, MatchResult
 from endomix.geometry import erode_mask, inside_mask
 
 if TYPE_CHECKING:
     from endomix.features.cache import FeatureCache
-
-SfmConfig = Any  # an endomix.labels.sfm.config.SfmConfig; the stage above this package, so never imported
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ class HybridMatcher:
 AUTO_GPU_MATCHER = "sift+aliked-lightglue"
 
 
-def choose_matcher(cfg: SfmConfig, device: str) -> tuple[SfmConfig, str]:
+def choose_matcher(cfg: MatchingConfig, device: str) -> tuple[MatchingConfig, str]:
     """Resolve ``matcher = "auto"`` for ``device`` (``cpu`` or ``cuda``): the config to run and why.
 
     On a GPU: ``sift+aliked-lightglue`` with ``hybrid_all_pairs`` (the union of SIFT's and ALIKED's
@@ -91,47 +91,49 @@ def choose_matcher(cfg: SfmConfig, device: str) -> tuple[SfmConfig, str]:
     pairs where SIFT is weak) with ``auto_cpu_max_keypoints``; the measurements behind both are in
     docs/sfm.md. Any other matcher is returned unchanged.
     """
-    from dataclasses import replace
-
     if cfg.matcher != "auto":
         return cfg, f"{cfg.matcher} (set by the recipe or --matcher)"
     if device == "cuda":
         return (replace(cfg, matcher=AUTO_GPU_MATCHER, hybrid_all_pairs=True),
                 f"auto on a GPU: {AUTO_GPU_MATCHER} on every pair (SIFT's and ALIKED's matches), "
-                f"{cfg.lightglue_max_keypoints} learned keypoints")
+                f"{cfg.lightglue.max_keypoints} learned keypoints")
     if cfg.auto_cpu_matcher == "sift":
         return replace(cfg, matcher="sift"), "auto on a CPU: sift (auto_cpu_matcher)"
-    out = replace(cfg, matcher=cfg.auto_cpu_matcher, lightglue_max_keypoints=cfg.auto_cpu_max_keypoints)
+    out = replace(cfg, matcher=cfg.auto_cpu_matcher,
+                  lightglue=replace(cfg.lightglue, max_keypoints=cfg.auto_cpu_max_keypoints))
     how = (f" on pairs where SIFT keeps < {cfg.hybrid_min_sift_matches} matches" if "+" in cfg.auto_cpu_matcher
            else "")
     return out, f"auto on a CPU: {cfg.auto_cpu_matcher}, {cfg.auto_cpu_max_keypoints} learned keypoints{how} (no GPU)"
 
 
-def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
-    """The matcher named by ``cfg.matcher``: a SiftMatcher, a LightGlueMatcher or a DenseMatcher."""
+def make_matcher(cfg: MatchingConfig, device: str = "cpu", erode_px: int = 4, seed: int = 0) -> object:
+    """The matcher named by ``cfg.matcher``: a SiftMatcher, a LightGlueMatcher or a DenseMatcher.
+
+    ``erode_px``: the FOV border the native-keypoint detectors leave out; ``seed``: LoFTR's random
+    weights (``loftr.allow_random``, tests and benchmarks only).
+    """
     if cfg.matcher == "auto":
         raise InputError("matcher auto must be resolved first (matchers.choose_matcher)")
-    if cfg.matcher in ("disk-lightglue", "aliked-lightglue"):
+    if cfg.matcher in LIGHTGLUE_MATCHERS:
         from endomix.features.lightglue import LightGlueMatcher
 
-        return LightGlueMatcher.from_config(cfg, device)
-    if cfg.matcher in ("sift+disk-lightglue", "sift+aliked-lightglue"):
-        from dataclasses import replace
-
+        return LightGlueMatcher.from_config(cfg.matcher.split("-")[0], cfg.lightglue, cfg.weights, device, erode_px)
+    if cfg.matcher in HYBRID_MATCHERS:
         from endomix.features.lightglue import LightGlueMatcher
 
-        learned = LightGlueMatcher.from_config(replace(cfg, matcher=cfg.matcher.split("+")[1]), device)
-        return HybridMatcher(make_matcher(replace(cfg, matcher="sift")), learned, cfg.hybrid_min_sift_matches,
-                             cfg.hybrid_all_pairs)
+        learned = LightGlueMatcher.from_config(cfg.matcher.split("+")[1].split("-")[0], cfg.lightglue, cfg.weights,
+                                               device, erode_px)
+        return HybridMatcher(make_matcher(replace(cfg, matcher="sift"), erode_px=erode_px), learned,
+                             cfg.hybrid_min_sift_matches, cfg.hybrid_all_pairs)
     if cfg.matcher == "sift":
-        return SiftMatcher(cfg.sift_contrast, cfg.sift_max_keypoints, cfg.sift_ratio, cfg.sift_mutual,
-                           cfg.mask_erode_px, cfg.sift_matching, cfg.sift_threads)
+        s = cfg.sift
+        return SiftMatcher(s.contrast, s.max_keypoints, s.ratio, s.mutual, erode_px, s.matching, s.threads)
     if cfg.matcher == "loftr":
         from endomix.features.loftr import LoftrMatcher
 
-        return LoftrMatcher.from_config(cfg, device)
+        return LoftrMatcher.from_config(cfg.loftr, cfg.weights, device, seed)
     if cfg.matcher in _FACTORIES:
-        return _FACTORIES[cfg.matcher](cfg)
+        return _FACTORIES[cfg.matcher](cfg, device)
     if cfg.matcher in _CLI_REGISTERED:
         raise InputError(f"the {cfg.matcher} matcher is registered by the endomix command line (endomix.cli) "
                          "from matcher.inference, which this process has not loaded; run `endomix build-sfm`, "
@@ -141,15 +143,16 @@ def make_matcher(cfg: SfmConfig, device: str = "cpu") -> object:
 
 
 # Seed matchers provided outside this package (the trained EndoMatcher lives in matcher/, downstream of
-# the labels). Whoever provides one registers a factory ``cfg -> DenseMatcher`` here: the CLI layer does
-# for ``endomatcher`` at start-up (endomix/cli/__init__.py), so importing this package never imports
-# matcher/ (data flows features -> labels -> matcher, not back).
-_FACTORIES: dict[str, Callable[[SfmConfig], DenseMatcher]] = {}
+# the labels). Whoever provides one registers a factory ``(cfg, device) -> DenseMatcher`` here: the CLI
+# layer does for ``endomatcher`` at start-up (endomix/cli/__init__.py), so importing this package never
+# imports matcher/ (data flows features -> labels -> matcher, not back).
+_FACTORIES: dict[str, Callable[[MatchingConfig, str], DenseMatcher]] = {}
 _CLI_REGISTERED = ("endomatcher",)
 
 
-def register_matcher(name: str, factory: Callable[[SfmConfig], DenseMatcher]) -> None:
-    """Make ``--matcher NAME`` build its seed matcher with ``factory(cfg)``."""
+def register_matcher(name: str, factory: Callable[[MatchingConfig, str], DenseMatcher]) -> None:
+    """Make ``--matcher NAME`` build its seed matcher with ``factory(cfg, device)`` (``cfg``: the
+    ``matching`` table, ``device``: resolved, ``cpu`` or ``cuda``)."""
     _FACTORIES[name] = factory
 
 

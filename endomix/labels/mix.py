@@ -137,13 +137,14 @@ def _section(recipe: Path | None, name: str) -> dict[str, Any]:
 
 
 def _config(cls, recipe: Path | None, section: str, *layers: dict[str, Any]):
-    """A stage config: the recipe's table, then each layer of overrides (None values skipped)."""
-    from endomix.config import from_dict
+    """A stage config: the recipe's table, then each layer of overrides (None values skipped; dotted
+    keys and nested tables merge into the recipe's nested tables)."""
+    from endomix.config import from_dict, merge
 
     data = _section(recipe, section)
     for layer in layers:
-        data.update({k: v for k, v in layer.items() if v is not None})
-    return from_dict(cls, data, prefix=f"[{section}].")
+        data = merge(data, layer)
+    return from_dict(cls, data, prefix=f"[{section}].", section=section)
 
 
 def _missing_inputs(src: MixSource) -> list[str]:
@@ -208,8 +209,8 @@ def _sfm_config(src: MixSource, mix: Mix):
     from endomix.labels.sfm.config import SfmConfig
 
     options = {k: v for k, v in src.options.items() if not (src.from_model and k in FROM_MODEL_KEYS)}
-    return _config(SfmConfig, src.recipe, "build_sfm", {"domain": src.domain, "max_gap": mix.settings.get("max_gap")},
-                   options)
+    return _config(SfmConfig, src.recipe, "build_sfm", {"domain": src.domain,
+                                                         "labels.max_gap": mix.settings.get("max_gap")}, options)
 
 
 def _build_sfm(src: MixSource, mix: Mix, out: Path, ex: ExecutorConfig) -> dict[str, Any]:

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from endomix.errors import InputError
+from endomix.features.config import MatchingConfig
 from endomix.features.matchers import register_matcher
 from endomix.features.types import MatchResult as SfmMatchResult
-from endomix.labels.sfm.config import SfmConfig
 from matcher.inference.config import MatchConfig
 from matcher.inference.models import load_model, model_input_size
 from matcher.inference.pair import match_pair
@@ -45,11 +45,12 @@ class EndoMatcherSeedMatcher:
         return SfmMatchResult(r.xy0[keep], r.xy1[keep], r.scores[keep])
 
 
-def seed_matcher(cfg: SfmConfig) -> EndoMatcherSeedMatcher:
-    """build-sfm's factory for ``--matcher endomatcher``: the checkpoint is ``cfg.weights``."""
+def seed_matcher(cfg: MatchingConfig, device: str = "auto") -> EndoMatcherSeedMatcher:
+    """build-sfm's factory for ``--matcher endomatcher``: the checkpoint is ``cfg.weights`` (the
+    ``matching`` table), run on ``device`` (build-sfm's, resolved)."""
     if not cfg.weights:
         raise InputError("--matcher endomatcher needs --checkpoint PATH (a checkpoint from `endomix train`)")
-    return EndoMatcherSeedMatcher(cfg.weights, device=cfg.device)
+    return EndoMatcherSeedMatcher(cfg.weights, device=device)
 
 
 register_matcher("endomatcher", seed_matcher)

@@ -1,9 +1,11 @@
 """SfM labels: seed matches (LoFTR, SIFT, EndoMatcher) -> COLMAP -> back-projected correspondences.
 
-Modules: ``config`` (SfmConfig), ``pairs`` (pair graph), ``intrinsics`` (K from the FOV),
-``shared_camera``, ``colmap`` (every pycolmap call), ``labels`` (visibility, occlusion, RANSAC),
-``refine`` and ``complete`` (track refinement and completion), ``build`` (per-clip pipeline and dataset
-build). The seed matchers (SIFT, LightGlue, LoFTR, their registry and cache) are in
+Modules: ``config`` (SfmConfig and its sub-configs, one per stage), ``seed`` (the seed matcher, its
+device, the seed stage), ``seed_cache``, ``pairs`` (pair graph), ``colmap`` (every pycolmap call),
+``intrinsics`` (K from the FOV, trusting and recording the camera, the focal check),
+``shared_camera`` (one camera per video), ``labels`` (visibility, occlusion, RANSAC), ``refine`` and
+``complete`` (track refinement and completion), ``pipeline`` (one clip), ``build`` (the dataset build).
+The seed matchers (SIFT, LightGlue, LoFTR, their registry, settings and cache) are in
 :mod:`endomix.features`. See docs/sfm.md.
 """
 

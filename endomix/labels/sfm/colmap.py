@@ -22,7 +22,7 @@ import numpy as np
 
 from endomix.errors import InputError
 from endomix.features.keypoints import KeypointGraph
-from endomix.labels.sfm.config import CAMERA_MODELS, SfmConfig
+from endomix.labels.sfm.config import CAMERA_MODELS, MappingConfig
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +39,16 @@ class CameraSpec:
     def fixed(self) -> bool:
         """Whether the intrinsics are known and held fixed."""
         return self.K is not None
+
+    def to_dict(self) -> dict:
+        """A fixed camera as JSON: model, K (our convention) and distortion (a video's shared camera)."""
+        return {"model": self.model, "K": np.asarray(self.K).tolist(), "dist": np.asarray(self.dist).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CameraSpec:
+        """The inverse of :meth:`to_dict`."""
+        return cls(str(d["model"]), np.asarray(d["K"], np.float64).reshape(3, 3),
+                   np.asarray(d["dist"], np.float64).reshape(-1))
 
 
 DIST_PARAMS = {"PINHOLE": 0, "SIMPLE_RADIAL": 1, "OPENCV": 4}
@@ -228,7 +238,7 @@ def _mapping_progress(n_images: int):
     return on_next_image
 
 
-def _seeded_pipeline(o, cfg: SfmConfig, seed: int):
+def _seeded_pipeline(o, cfg: MappingConfig, seed: int):
     """Settings both mappers share: single-threaded and seeded, several models, our minimum sizes."""
     o.num_threads = 1  # determinism: the same inputs give the same model in any process
     o.random_seed = int(seed)
@@ -240,7 +250,7 @@ def _seeded_pipeline(o, cfg: SfmConfig, seed: int):
     return o
 
 
-def mapper_options(cfg: SfmConfig, seed: int, fixed_intrinsics: bool):
+def mapper_options(cfg: MappingConfig, seed: int, fixed_intrinsics: bool):
     """IncrementalPipelineOptions relaxed for forward-moving endoscopy, single-threaded and seeded."""
     import pycolmap
 
@@ -269,7 +279,7 @@ def mapper_options(cfg: SfmConfig, seed: int, fixed_intrinsics: bool):
     return o
 
 
-def global_mapper_options(cfg: SfmConfig, seed: int, fixed_intrinsics: bool):
+def global_mapper_options(cfg: MappingConfig, seed: int, fixed_intrinsics: bool):
     """GlobalPipelineOptions (GLOMAP) with our triangulation angles, single-threaded and seeded."""
     import pycolmap
 
@@ -297,7 +307,7 @@ def _set_colmap_logging() -> None:
     pycolmap.logging.minloglevel = 0 if verbose else 2
 
 
-def mapping_focal_factors(cfg: SfmConfig, fixed_intrinsics: bool) -> tuple[float, ...]:
+def mapping_focal_factors(cfg: MappingConfig, fixed_intrinsics: bool) -> tuple[float, ...]:
     """Initial focal factors of the mapping attempts: ``init_focal_factor``, then the retries.
 
     Fixed intrinsics have nothing to retry. Retries equal to an earlier factor are skipped.
@@ -312,7 +322,7 @@ def mapping_focal_factors(cfg: SfmConfig, fixed_intrinsics: bool) -> tuple[float
 
 
 def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height: int, camera: CameraSpec,
-                cfg: SfmConfig, seed: int, export_dir: str | Path | None = None,
+                cfg: MappingConfig, seed: int, export_dir: str | Path | None = None,
                 frames: list[np.ndarray] | None = None) -> SparseModel:
     """Write the keypoint graph to a COLMAP database, verify pairs, map, keep the largest model.
 
@@ -416,7 +426,7 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
     return model
 
 
-def _two_view_geometries(graph: KeypointGraph, cam, tv_opts, cfg: SfmConfig):
+def _two_view_geometries(graph: KeypointGraph, cam, tv_opts, cfg: MappingConfig):
     """(geometry or None, pair, matches) of every pair with matches, in the graph's order.
 
     Each pair's RANSAC is seeded and independent of the others, so ``verify_threads`` threads

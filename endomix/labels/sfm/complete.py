@@ -30,6 +30,7 @@ import numpy as np
 from endomix.labels.sfm import colmap
 from endomix.labels.sfm.align import align_many
 from endomix.labels.sfm.colmap import SparseModel
+from endomix.labels.sfm.config import CompleteConfig, LabelConfig, RefineConfig
 from endomix.labels.sfm.refine import (
     RefineSettings,
     _prepare,
@@ -47,7 +48,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CompleteSettings:
-    """Where and how strictly tracks are completed (the ``complete_*`` fields of SfmConfig)."""
+    """Where and how strictly tracks are completed (from :class:`~endomix.labels.sfm.config.CompleteConfig`)."""
 
     window: int = 20            # frames beyond a track's first and last observation that are searched
     align: RefineSettings = RefineSettings(max_shift_px=3.0, min_ncc=0.85)
@@ -62,7 +63,8 @@ class CompletedTracks:
     stats: dict
 
 
-def candidates(model: SparseModel, mask: np.ndarray, cfg, window: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+def candidates(model: SparseModel, mask: np.ndarray, cfg: LabelConfig,
+               window: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Per registered frame index: the points to look for there and their projections
     ``(frame index, point ids, xy)``: usable in the frame (:func:`labels.frame_view` with ``cfg``),
     not observed in it, and within ``window`` frames of the track's ends."""
@@ -83,12 +85,12 @@ def candidates(model: SparseModel, mask: np.ndarray, cfg, window: int) -> list[t
     return out
 
 
-def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.ndarray, cfg,
+def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.ndarray, cfg: LabelConfig,
                     s: CompleteSettings) -> CompletedTracks:
     """New observations of every point in the frames near its track (see the module docstring).
 
     ``frames`` maps clip frame index -> RGB frame (the registered ones); ``mask`` is the eroded FOV
-    mask; ``cfg`` (an SfmConfig) gives the visibility and occlusion rules of :func:`candidates`.
+    mask; ``cfg`` (the labels' config) gives the visibility and occlusion rules of :func:`candidates`.
     Every alignment depends on its candidate alone (the batched aligner, ``align.align_many``) and
     results are merged in order, so any thread count gives the same bytes.
     """
@@ -130,21 +132,23 @@ def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.
     return CompletedTracks(out, stats)
 
 
-def complete_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray, cfg, fixed_intrinsics: bool,
-                   export_dir=None) -> tuple[SparseModel, dict]:
+def complete_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray, cfg: CompleteConfig,
+                   refine: RefineConfig, labels: LabelConfig, fixed_intrinsics: bool, export_dir=None,
+                   device: str = "auto") -> tuple[SparseModel, dict]:
     """The ``complete_tracks`` stage of build-sfm: complete every track, then bundle-adjust the model
-    with the new observations (``colmap.bundle_adjust``: observations beyond
-    ``refine_ba_max_error_px`` removed). ``frames`` are indexed by clip frame index, ``mask`` is the
-    eroded FOV mask, ``cfg`` an SfmConfig. Returns the adjusted model and the stage's figures."""
-    patch = scaled_patch(cfg.refine_patch_px, max(model.width, model.height))
-    s = CompleteSettings(window=cfg.complete_window,
-                         align=RefineSettings(patch_px=patch, max_shift_px=cfg.complete_max_shift_px,
-                                              min_ncc=cfg.complete_min_ncc, threads=cfg.label_threads,
-                                              device=cfg.device))
-    res = complete_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, cfg, s)
-    out = colmap.bundle_adjust(res.model, res.model.track_xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
+    with the new observations (``colmap.bundle_adjust``: observations beyond ``refine.ba_max_error_px``
+    removed). ``frames`` are indexed by clip frame index, ``mask`` is the eroded FOV mask. Track
+    refinement's patch and bundle adjustment (``refine``) are used; ``labels`` gives the visibility and
+    occlusion rules and the thread count; the alignments run on ``device``. Returns the adjusted model
+    and the stage's figures."""
+    patch = scaled_patch(refine.patch_px, max(model.width, model.height))
+    s = CompleteSettings(window=cfg.window,
+                         align=RefineSettings(patch_px=patch, max_shift_px=cfg.max_shift_px,
+                                              min_ncc=cfg.min_ncc, threads=labels.threads, device=device))
+    res = complete_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, labels, s)
+    out = colmap.bundle_adjust(res.model, res.model.track_xy, fixed_intrinsics, refine.ba_max_error_px,
                                export_dir=export_dir, frames=frames,
-                               function_tolerance=cfg.refine_ba_function_tolerance)
+                               function_tolerance=refine.ba_function_tolerance)
     stats = {**res.stats, "observations_kept": int(len(out.track_frames)),
              "points_before": int(len(model.points3D)), "points_after": int(len(out.points3D)),
              "reprojection_error_before": float(model.mean_reprojection_error),

@@ -1,75 +1,63 @@
-"""The frozen configuration of `endomix build-sfm` (recipe table ``[build_sfm]``).
+"""The frozen configuration of `endomix build-sfm` (recipe table ``[build_sfm]`` and its sub-tables).
 
-Defaults are documented in docs/sfm.md; every field can be set in a TOML recipe and the CLI flags
-override the recipe.
+:class:`SfmConfig` holds what runs (domain, seed, device, the FOV mask and the stage switches) and one
+typed sub-config per stage, each handed only to its own module:
+
+- ``matching`` (:class:`~endomix.features.config.MatchingConfig`, with ``sift``, ``lightglue`` and
+  ``loftr``): the seed matcher, ``endomix.features``;
+- ``pairs`` (:class:`PairsConfig`): the SfM pair graph, ``pairs.py``;
+- ``mapping`` (:class:`MappingConfig`): verification and COLMAP's mapper, ``colmap.py``;
+- ``refine`` / ``complete`` (:class:`RefineConfig`, :class:`CompleteConfig`): ``refine.py``, ``complete.py``;
+- ``labels`` (:class:`LabelConfig`, with ``occlusion``): ``labels.py``;
+- ``intrinsics`` (:class:`IntrinsicsConfig`, with ``shared_camera`` and ``focal_check``):
+  ``intrinsics.py``, ``shared_camera.py``.
+
+In a recipe each is a table: ``[build_sfm.refine]``, ``[build_sfm.matching.sift]`` (or dotted keys,
+``sift.contrast = 0.005`` under ``[build_sfm.matching]``). The flat keys of the config before it was
+nested (``refine_max_shift_px``) are refused with their new place (:data:`FLAT_KEYS`); the same table
+gives :func:`flat_dict`, the old flat view that the seed-cache and calibration keys are computed from
+(so caches of older builds stay valid), and :func:`nest_flat`, which reads an old flat record. Defaults
+are documented in docs/sfm.md; the CLI flags override the recipe.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
 
 from endomix.errors import InputError
+from endomix.features.config import (  # noqa: F401 - re-exported: the matcher names are part of this config
+    HYBRID_MATCHERS,
+    LIGHTGLUE_MATCHERS,
+    MATCHERS,
+    LightGlueConfig,
+    LoftrConfig,
+    MatchingConfig,
+    SiftConfig,
+    check_matching,
+    check_range,
+)
 
 CAMERA_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "OPENCV")
-MATCHERS = ("auto", "sift", "disk-lightglue", "aliked-lightglue", "sift+disk-lightglue", "sift+aliked-lightglue",
-            "loftr", "endomatcher")
-LIGHTGLUE_MATCHERS = ("disk-lightglue", "aliked-lightglue")
-HYBRID_MATCHERS = ("sift+disk-lightglue", "sift+aliked-lightglue")
 
 
 @dataclass(frozen=True)
-class SfmConfig:
-    """Everything that decides the labels of one clip (and so the dataset's bytes)."""
+class PairsConfig:
+    """The SfM pair graph (gaps in clip frame indices; ``pairs.sfm_pairs``)."""
 
-    # what to run
-    # auto: decided per device by ``matchers.choose_matcher`` (docs/sfm.md, "Choosing the seed")
-    matcher: Literal["auto", "sift", "disk-lightglue", "aliked-lightglue", "sift+disk-lightglue",
-                     "sift+aliked-lightglue", "loftr", "endomatcher"] = "auto"
-    weights: str | None = None            # a weights file or folder (endomix.weights), or an EndoMatcher checkpoint
-    camera: str = "SIMPLE_RADIAL"         # a COLMAP model name, a K.txt, or a camera.json (K + distortion)
-    domain: str = "endoscopy"
-    seed: int = 0
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    # pair graph (gaps in clip frame indices)
-    max_gap: int = 20                     # labels cover every registered pair up to this gap
     window: int = 3                       # SfM pairs: every pair with gap <= window ...
-    long_gaps: tuple[int, ...] = (5, 10, 15, 20)  # ... plus these gaps (those <= max_gap)
+    long_gaps: tuple[int, ...] = (5, 10, 15, 20)  # ... plus these gaps (those <= labels.max_gap)
     long_gap_step: int = 1                # ... from every k-th frame (keyframes); 3 loses long-gap labels (docs/sfm.md)
-    # SIFT
-    sift_contrast: float = 0.01           # low: endoscopic texture is faint (field notes)
-    sift_max_keypoints: int = 4000
-    sift_ratio: float = 0.8
-    sift_mutual: bool = True
-    # batched: one exact float32 BLAS product per pair (same matches, docs/sfm.md "Speed");
-    # opencv: cv2.BFMatcher per pair in both directions (the original path)
-    sift_matching: Literal["batched", "opencv"] = "batched"
-    sift_threads: int = 2                 # batched: frames and pairs matched in this many threads
-    mask_erode_px: int = 4                # FOV border eroded before detecting and labelling
-    # DISK / ALIKED + LightGlue (lightglue.py); weights from endomix.weights
-    lightglue_max_keypoints: int = 2048   # per frame, strongest inside the eroded FOV
-    lightglue_detection_threshold: float = 0.0  # detector score floor (the budget does the cutting)
-    lightglue_filter_threshold: float = 0.1     # LightGlue match score floor (its default)
-    lightglue_depth_confidence: float = 0.95    # adaptive depth (early exit), -1 = off
-    lightglue_width_confidence: float = 0.99    # adaptive width (point pruning), -1 = off
-    lightglue_max_side: int = 640         # frames larger than this are resized for the networks
-    lightglue_batch: int = 8              # frames / pairs per forward pass on a GPU (CPU: 1)
-    # sift+<learned>: SIFT on every pair, the learned matcher on pairs where SIFT keeps fewer matches
-    # (or, with hybrid_all_pairs, on every pair: the union of both seeds)
-    hybrid_min_sift_matches: int = 100
-    hybrid_all_pairs: bool = False
-    # auto on a CPU (docs/sfm.md, "Choosing the seed"): this matcher, with this keypoint budget
-    auto_cpu_matcher: str = "sift+aliked-lightglue"
-    auto_cpu_max_keypoints: int = 1024
-    # LoFTR
-    loftr_allow_random: bool = False      # tests and speed benchmarks only; logged loudly
-    loftr_download: bool = True           # try kornia's download when no local file is found
-    loftr_batch: int = 4                  # pairs per forward pass
-    loftr_both_directions: bool = True    # LoFTR refines only its 2nd image: run (a,b) and (b,a)
-    loftr_min_conf: float = 0.2
-    loftr_max_side: int = 640             # matching resolution cap (coordinates mapped back)
-    cell_px: float = 2.0                  # dense matches snap to keypoints on this grid
-    # COLMAP
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Two-view verification and COLMAP's mapper (``colmap.reconstruct``); COLMAP's option names."""
+
+    # incremental (COLMAP's mapper) or global (GLOMAP: rotation averaging, global positioning, one
+    # bundle adjustment); docs/sfm.md "Speed" compares them
+    mapper: Literal["incremental", "global"] = "incremental"
     init_focal_factor: float = 1.2        # initial f = factor * max(W, H) (COLMAP's default)
     verify_max_error_px: float = 3.0      # two-view geometric verification RANSAC threshold
     verify_min_inliers: int = 15
@@ -86,9 +74,6 @@ class SfmConfig:
     tri_min_angle: float = 0.5            # default 1.5
     filter_min_tri_angle: float = 0.5     # default 1.5
     filter_max_reproj_error: float = 4.0
-    # incremental (COLMAP's mapper) or global (GLOMAP: rotation averaging, global positioning, one
-    # bundle adjustment); docs/sfm.md "Speed" compares them
-    mapper: Literal["incremental", "global"] = "incremental"
     # incremental mapper: global BA when the model has grown by these ratios (COLMAP: 1.1, 1.1, 5);
     # each new frame's local BA keeps the model accurate in between (docs/sfm.md "Speed")
     ba_global_frames_ratio: float = 3.0
@@ -100,36 +85,61 @@ class SfmConfig:
     # (docs/sfm.md, "Retries"); () turns retries off.
     retry_min_registered_ratio: float = 0.9
     retry_focal_factors: tuple[float, ...] = (0.6, 0.35)
+    # a model is kept when it registers at least max(min_registered, ceil(min_registered_ratio * frames))
     min_registered: int = 3
     min_registered_ratio: float = 0.5
-    export_colmap: bool = True            # also write DATASET/colmap/<clip_id>/*.bin
-    # track refinement after mapping (refine.py; docs/sfm.md "Long gaps"): every observation of a
-    # track aligned (affine ECC) to the track's middle observation, then bundle adjustment again
-    refine_tracks: bool = True
-    refine_patch_px: int = 17             # odd side of the reference patch at 384 px (scaled to the clip, >= 11)
-    refine_max_shift_px: float = 3.0      # an alignment moving an observation further is not trusted
-    refine_min_ncc: float = 0.8           # ... nor one ending below this correlation
-    refine_ba_max_error_px: float = 1.0   # observations reprojecting beyond this after the BA are removed
+
+    def need(self, n_frames: int) -> int:
+        """Registered frames a model of an ``n_frames`` clip needs to be kept."""
+        return max(self.min_registered, int(math.ceil(self.min_registered_ratio * n_frames)))
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Track refinement after mapping (refine.py; docs/sfm.md "Long gaps"): every observation of a
+    track aligned (affine ECC) to the track's middle observation, then bundle adjustment again.
+    Track completion uses the same patch and bundle adjustment."""
+
+    patch_px: int = 17                    # odd side of the reference patch at 384 px (scaled to the clip, >= 11)
+    max_shift_px: float = 3.0             # an alignment moving an observation further is not trusted
+    min_ncc: float = 0.8                  # ... nor one ending below this correlation
+    ba_max_error_px: float = 1.0          # observations reprojecting beyond this after the BA are removed
     # the refinement and completion BAs stop once the cost changes by less than this (relative; COLMAP's
     # 0 runs all 50 iterations): 1e-5 halves them for 0.01% of focal (docs/sfm.md, "Batched alignment")
-    refine_ba_function_tolerance: float = 1e-5
-    # track completion after refinement (complete.py; docs/sfm.md "Track completion"): each point's
-    # reference patch aligned into the frames within complete_window of its track where it projects,
-    # usable, but was not detected; found ones become observations, then bundle adjustment again
-    complete_tracks: bool = True
-    complete_window: int = 20             # = max_gap: a label pairs frames up to max_gap apart
-    complete_max_shift_px: float = 3.0    # from the projection: farther is not the same point
-    complete_min_ncc: float = 0.85        # stricter than refinement's 0.8: nothing was detected there
-    # labels
+    ba_function_tolerance: float = 1e-5
+
+
+@dataclass(frozen=True)
+class CompleteConfig:
+    """Track completion after refinement (complete.py; docs/sfm.md "Track completion"): each point's
+    reference patch aligned into the frames within ``window`` of its track where it projects, usable,
+    but was not detected; found ones become observations, then bundle adjustment again."""
+
+    window: int = 20                      # = labels.max_gap: a label pairs frames up to max_gap apart
+    max_shift_px: float = 3.0             # from the projection: farther is not the same point
+    min_ncc: float = 0.85                 # stricter than refinement's 0.8: nothing was detected there
+
+
+@dataclass(frozen=True)
+class OcclusionConfig:
+    """The sparse z-buffer of a frame (``labels.occluded``)."""
+
+    window: int = 3                       # z-buffer of frame t: points observed within t +- this
+    radius_px: float = 4.0                # at 384 px, scaled with the clip's larger side (labels.occlusion_radius)
+    margin: float = 0.05                  # occluded if >= min_count points are 5% nearer, within radius
+    # 1 since track completion: the z-buffer is dense and its points photometrically found (2 before)
+    min_count: int = 1
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Which pairs get labels and the checks every label passes (labels.py)."""
+
+    max_gap: int = 20                     # labels cover every registered pair up to this gap
     # a point is visible in frame s if observed within s +- this; 10 (not 3) roughly doubles the labels
     # at gaps 10-20 at the same per-gap accuracy once affine_check_px is 1.5 (docs/sfm.md, "Density")
     visibility_window: int = 10
     require_target_visibility: bool = True  # ... and observed within t +- visibility_window
-    occlusion_window: int = 3             # z-buffer of frame t: points observed within t +- this
-    occlusion_radius_px: float = 4.0      # at 384 px, scaled with the clip's larger side (labels.occlusion_radius)
-    occlusion_margin: float = 0.05        # occluded if >= min_count points are 5% nearer, within radius
-    # 1 since track completion: the z-buffer is dense and its points photometrically found (2 before)
-    occlusion_min_count: int = 1
     ransac_px: float = 1.0
     ransac_confidence: float = 0.9999
     # local-motion check: a label whose x_t is more than affine_check_px from the affine map fitted
@@ -138,138 +148,251 @@ class SfmConfig:
     affine_check_k: int = 10
     affine_check_px: float = 0.75         # 1.5 before track completion (docs/sfm.md "Track completion")
     min_corr_per_pair: int = 50
-    label_threads: int = 2                # pairs labelled, tracks refined in this many threads (same bytes as 1)
     max_corr_per_pair: int = 0            # 0 = keep all
+    threads: int = 2                      # pairs labelled, tracks refined in this many threads (same bytes as 1)
+    occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
+
+
+@dataclass(frozen=True)
+class SharedCameraConfig:
+    """One camera per source video (docs/sfm.md, "Shared camera"): self-calibrate up to ``candidates``
+    clips of each video (0 = all), take the median intrinsics of the best ``clips`` and map every clip
+    of the video with them held fixed."""
+
+    enabled: bool = True
+    clips: int = 3
+    candidates: int = 8
+
+
+@dataclass(frozen=True)
+class FocalCheckConfig:
+    """Focal check (docs/sfm.md, "Focal check"): a clip mapped with its own camera (not a video's shared
+    one) is mapped again with SIMPLE_PINHOLE self-calibration from each of these initial focal factors
+    (x max(W, H)); when their focals spread by more than ``max_spread`` the clip does not determine its
+    focal, and `endomix audit` flags it (as it flags a focal more than ``max_spread`` from theirs when
+    they agree). () turns it off: it is off by default because it maps a clip three more times
+    (+50-80% mapping time; issue 17 puts speed first); pipelines/sfm_focal_check.toml turns it on."""
+
+    factors: tuple[float, ...] = ()
+    max_spread: float = 0.1
+
+
+@dataclass(frozen=True)
+class IntrinsicsConfig:
+    """The camera and whether to trust it (intrinsics.py, shared_camera.py)."""
+
+    camera: str = "SIMPLE_RADIAL"         # a COLMAP model name, a K.txt, or a camera.json (K + distortion)
     # intrinsics you can trust (docs/sfm.md, "Intrinsics"): a self-calibrated camera whose focal
     # leaves this field of view (degrees, across the FOV mask's width), or whose aspect, principal
     # point or distortion leave these limits, is re-mapped ("remap") or kept and flagged ("flag")
     fov_deg: tuple[float, float] = (60.0, 170.0)
-    intrinsics_policy: Literal["remap", "flag"] = "remap"
+    policy: Literal["remap", "flag"] = "remap"
     max_aspect_dev: float = 0.1           # |fy / fx - 1|
     max_principal_offset: float = 0.1     # share of the image size from its centre
     max_distortion: float = 0.5           # the FOV rim moved by this share of its radius ...
     max_pincushion: float = 0.1           # ... or outwards by this share (endoscopes are barrel)
-    mask: str | None = None               # a known FOV mask (image) used for every clip
-    # one camera per source video (docs/sfm.md, "Shared camera"): self-calibrate up to
-    # shared_camera_candidates clips of each video (0 = all), take the median intrinsics of the best
-    # shared_camera_clips and map every clip of the video with them held fixed
-    shared_camera: bool = True
-    shared_camera_clips: int = 3
-    shared_camera_candidates: int = 8
-    # focal check (docs/sfm.md, "Focal check"): a clip mapped with its own camera (not a video's
-    # shared one) is mapped again with SIMPLE_PINHOLE self-calibration from each of these initial
-    # focal factors (x max(W, H)); when their focals spread by more than focal_check_max_spread the
-    # clip does not determine its focal, and `endomix audit` flags it (as it flags a focal more than
-    # focal_check_max_spread from theirs when they agree). () turns it off: it is off by default
-    # because it maps a clip three more times (+50-80% mapping time; issue 17 puts speed first);
-    # pipelines/sfm_focal_check.toml turns it on.
-    focal_check_factors: tuple[float, ...] = ()
-    focal_check_max_spread: float = 0.1
     # a last bundle adjustment of a self-calibrated camera with its principal point free (after track
     # completion; kept only if it passes max_principal_offset). Off by default: measured on two clips
     # only (docs/sfm.md, "Focal check": the sinus sample's reference principal point is 87/68 px
     # off-centre, and holding it at the centre costs its focal 9.5%)
     refine_principal_point: bool = False
+    shared_camera: SharedCameraConfig = field(default_factory=SharedCameraConfig)
+    focal_check: FocalCheckConfig = field(default_factory=FocalCheckConfig)
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    """Everything that decides the labels of one clip (and so the dataset's bytes)."""
+
+    # "sfm config: 'refine_max_shift_px' moved to [build_sfm.refine] max_shift_px" (endomix.config.from_dict)
+    config_name: ClassVar[str] = "sfm"
+    domain: str = "endoscopy"
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # learned seed matching and the track alignment
+    mask: str | None = None               # a known FOV mask (image) used for every clip
+    mask_erode_px: int = 4                # FOV border eroded before detecting and labelling
+    export_colmap: bool = True            # also write DATASET/colmap/<clip_id>/*.bin
+    refine_tracks: bool = True            # the [refine] stage (--refine-tracks)
+    complete_tracks: bool = True          # the [complete] stage (--complete-tracks)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    pairs: PairsConfig = field(default_factory=PairsConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    complete: CompleteConfig = field(default_factory=CompleteConfig)
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    intrinsics: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
+
+    @classmethod
+    def moved_key(cls, key: str) -> str | None:
+        """The dotted place of a flat key of the config before it was nested (``None``: not one)."""
+        return FLAT_KEYS.get(key)
 
     def validate(self) -> None:
-        """Reject values that cannot work, with what to do."""
-        if self.matcher not in MATCHERS:
-            raise InputError(f"unknown matcher {self.matcher!r}; use one of {', '.join(MATCHERS)}")
-        if self.auto_cpu_matcher not in ("sift", *LIGHTGLUE_MATCHERS, *HYBRID_MATCHERS):
-            allowed = ", ".join(LIGHTGLUE_MATCHERS + HYBRID_MATCHERS)
-            raise InputError(f"auto_cpu_matcher must be sift or one of {allowed}, got {self.auto_cpu_matcher!r}")
-        if self.lightglue_max_keypoints < 8 or self.auto_cpu_max_keypoints < 8:
-            raise InputError("lightglue_max_keypoints and auto_cpu_max_keypoints must be >= 8")
-        if self.sift_matching not in ("batched", "opencv"):
-            raise InputError(f"sift_matching must be batched or opencv, got {self.sift_matching!r}")
-        if self.sift_threads < 1 or self.verify_threads < 1 or self.label_threads < 1:
-            raise InputError(f"sift_threads, verify_threads and label_threads must be >= 1, got "
-                             f"{self.sift_threads}, {self.verify_threads}, {self.label_threads}")
-        if self.verify_model not in ("fundamental", "shared_focal"):
-            raise InputError(f"verify_model must be fundamental or shared_focal, got {self.verify_model!r}")
-        if self.max_gap < 1:
-            raise InputError(f"max_gap must be >= 1, got {self.max_gap}")
-        if self.mapper not in ("incremental", "global"):
-            raise InputError(f"mapper must be incremental or global, got {self.mapper!r}")
-        if self.ba_global_frames_ratio <= 1 or self.ba_global_points_ratio <= 1 or self.ba_global_max_refinements < 1:
-            raise InputError("ba_global_frames_ratio and ba_global_points_ratio must be > 1, "
-                             "ba_global_max_refinements >= 1")
-        if self.long_gap_step < 1:
-            raise InputError(f"long_gap_step must be >= 1 (1 = long gaps from every frame), got {self.long_gap_step}")
-        if self.window < 1:
-            raise InputError(f"window must be >= 1, got {self.window}")
-        if self.cell_px <= 0:
-            raise InputError(f"cell_px must be > 0, got {self.cell_px}")
-        if not 0 < self.ransac_px <= 1.0:
-            raise InputError(f"ransac_px must be in (0, 1] (a strict check), got {self.ransac_px}")
-        if self.affine_check_k != 0 and self.affine_check_k < 3:
-            raise InputError(f"affine_check_k must be 0 (off) or >= 3 (an affine map needs 3 points), "
-                             f"got {self.affine_check_k}")
-        if self.affine_check_px <= 0:
-            raise InputError(f"affine_check_px must be > 0, got {self.affine_check_px}")
-        if not 0 <= self.min_registered_ratio <= 1:
-            raise InputError(f"min_registered_ratio must be in [0, 1], got {self.min_registered_ratio}")
-        if not 0 <= self.retry_min_registered_ratio <= 1:
-            raise InputError(f"retry_min_registered_ratio must be in [0, 1], got "
-                             f"{self.retry_min_registered_ratio}")
-        if len(self.retry_focal_factors) > 4 or any(f <= 0 for f in self.retry_focal_factors):
-            raise InputError(f"retry_focal_factors must be at most 4 values > 0, got {self.retry_focal_factors}")
-        if len(self.focal_check_factors) > 4 or any(f <= 0 for f in self.focal_check_factors):
-            raise InputError(f"focal_check_factors must be at most 4 values > 0, got {self.focal_check_factors}")
-        if not 0 < self.focal_check_max_spread < 1:
-            raise InputError(f"focal_check_max_spread must be in (0, 1), got {self.focal_check_max_spread}")
-        if self.init_focal_factor <= 0:
-            raise InputError(f"init_focal_factor must be > 0, got {self.init_focal_factor}")
-        if self.refine_patch_px < 5 or self.refine_patch_px % 2 == 0:
-            raise InputError(f"refine_patch_px must be odd and >= 5 (the patch side at 384 px), got "
-                             f"{self.refine_patch_px}")
-        if not 0 <= self.refine_ba_function_tolerance < 1:
-            raise InputError(f"refine_ba_function_tolerance must be in [0, 1), got {self.refine_ba_function_tolerance}")
-        if self.refine_max_shift_px <= 0 or self.refine_ba_max_error_px <= 0 or not -1 <= self.refine_min_ncc <= 1:
-            raise InputError("refine_max_shift_px and refine_ba_max_error_px must be > 0, refine_min_ncc in [-1, 1]")
-        if self.complete_window < 1 or self.complete_max_shift_px <= 0 or not -1 <= self.complete_min_ncc <= 1:
-            raise InputError("complete_window must be >= 1, complete_max_shift_px > 0, complete_min_ncc in [-1, 1]")
-        if self.min_registered < 2:
-            raise InputError(f"min_registered must be >= 2, got {self.min_registered}")
+        """Reject values that cannot work, with what to do (keys named as a recipe spells them)."""
+        check_matching(self.matching, "matching.")
+        p, m, r, c, lab, i = self.pairs, self.mapping, self.refine, self.complete, self.labels, self.intrinsics
+        if m.verify_threads < 1 or lab.threads < 1:
+            raise InputError(f"mapping.verify_threads and labels.threads must be >= 1, got {m.verify_threads}, "
+                             f"{lab.threads}")
+        if m.verify_model not in ("fundamental", "shared_focal"):
+            raise InputError(f"mapping.verify_model must be fundamental or shared_focal, got {m.verify_model!r}")
+        if lab.max_gap < 1:
+            raise InputError(f"labels.max_gap must be >= 1, got {lab.max_gap}")
+        if m.mapper not in ("incremental", "global"):
+            raise InputError(f"mapping.mapper must be incremental or global, got {m.mapper!r}")
+        if m.ba_global_frames_ratio <= 1 or m.ba_global_points_ratio <= 1 or m.ba_global_max_refinements < 1:
+            raise InputError("mapping.ba_global_frames_ratio and mapping.ba_global_points_ratio must be > 1, "
+                             "mapping.ba_global_max_refinements >= 1")
+        if p.long_gap_step < 1:
+            raise InputError(f"pairs.long_gap_step must be >= 1 (1 = long gaps from every frame), got "
+                             f"{p.long_gap_step}")
+        if p.window < 1:
+            raise InputError(f"pairs.window must be >= 1, got {p.window}")
+        if not 0 < lab.ransac_px <= 1.0:
+            raise InputError(f"labels.ransac_px must be in (0, 1] (a strict check), got {lab.ransac_px}")
+        if lab.affine_check_k != 0 and lab.affine_check_k < 3:
+            raise InputError(f"labels.affine_check_k must be 0 (off) or >= 3 (an affine map needs 3 points), "
+                             f"got {lab.affine_check_k}")
+        if lab.affine_check_px <= 0:
+            raise InputError(f"labels.affine_check_px must be > 0, got {lab.affine_check_px}")
+        if not 0 <= m.min_registered_ratio <= 1:
+            raise InputError(f"mapping.min_registered_ratio must be in [0, 1], got {m.min_registered_ratio}")
+        if not 0 <= m.retry_min_registered_ratio <= 1:
+            raise InputError(f"mapping.retry_min_registered_ratio must be in [0, 1], got "
+                             f"{m.retry_min_registered_ratio}")
+        if len(m.retry_focal_factors) > 4 or any(f <= 0 for f in m.retry_focal_factors):
+            raise InputError(f"mapping.retry_focal_factors must be at most 4 values > 0, got "
+                             f"{m.retry_focal_factors}")
+        fc = i.focal_check
+        if len(fc.factors) > 4 or any(f <= 0 for f in fc.factors):
+            raise InputError(f"intrinsics.focal_check.factors must be at most 4 values > 0, got {fc.factors}")
+        if not 0 < fc.max_spread < 1:
+            raise InputError(f"intrinsics.focal_check.max_spread must be in (0, 1), got {fc.max_spread}")
+        if m.init_focal_factor <= 0:
+            raise InputError(f"mapping.init_focal_factor must be > 0, got {m.init_focal_factor}")
+        if r.patch_px < 5 or r.patch_px % 2 == 0:
+            raise InputError(f"refine.patch_px must be odd and >= 5 (the patch side at 384 px), got {r.patch_px}")
+        if not 0 <= r.ba_function_tolerance < 1:
+            raise InputError(f"refine.ba_function_tolerance must be in [0, 1), got {r.ba_function_tolerance}")
+        if r.max_shift_px <= 0 or r.ba_max_error_px <= 0 or not -1 <= r.min_ncc <= 1:
+            raise InputError("refine.max_shift_px and refine.ba_max_error_px must be > 0, refine.min_ncc in [-1, 1]")
+        if c.window < 1 or c.max_shift_px <= 0 or not -1 <= c.min_ncc <= 1:
+            raise InputError("complete.window must be >= 1, complete.max_shift_px > 0, complete.min_ncc in [-1, 1]")
+        if m.min_registered < 2:
+            raise InputError(f"mapping.min_registered must be >= 2, got {m.min_registered}")
         from endomix.labels.sfm.fov_range import parse_fov_range
 
-        parse_fov_range(self.fov_deg)
-        if self.intrinsics_policy not in ("remap", "flag"):
-            raise InputError(f"intrinsics_policy must be remap or flag, got {self.intrinsics_policy!r}")
-        if min(self.max_aspect_dev, self.max_principal_offset, self.max_distortion, self.max_pincushion) <= 0:
-            raise InputError("max_aspect_dev, max_principal_offset, max_distortion, max_pincushion must be > 0")
-        if self.shared_camera_clips < 1 or self.shared_camera_candidates < 0:
-            raise InputError(f"shared_camera_clips must be >= 1 and shared_camera_candidates >= 0 (0 = all), got "
-                             f"{self.shared_camera_clips}, {self.shared_camera_candidates}")
-        _check_ranges(self)
-        if self.camera not in CAMERA_MODELS and not self.camera.endswith((".txt", ".npy", ".json")):
+        parse_fov_range(i.fov_deg)
+        if i.policy not in ("remap", "flag"):
+            raise InputError(f"intrinsics.policy must be remap or flag, got {i.policy!r}")
+        if min(i.max_aspect_dev, i.max_principal_offset, i.max_distortion, i.max_pincushion) <= 0:
+            raise InputError("intrinsics.max_aspect_dev, max_principal_offset, max_distortion and max_pincushion "
+                             "must be > 0")
+        sc = i.shared_camera
+        if sc.clips < 1 or sc.candidates < 0:
+            raise InputError(f"intrinsics.shared_camera.clips must be >= 1 and candidates >= 0 (0 = all), got "
+                             f"{sc.clips}, {sc.candidates}")
+        for name, lo, hi, lo_incl in _RANGES:
+            check_range(self, name, lo, hi, lo_incl)
+        if i.camera not in CAMERA_MODELS and not i.camera.endswith((".txt", ".npy", ".json")):
             raise InputError(f"--camera must be one of {', '.join(CAMERA_MODELS)}, a K.txt file of fixed "
-                             f"intrinsics or a camera.json (K and distortion), got {self.camera!r}")
+                             f"intrinsics or a camera.json (K and distortion), got {i.camera!r}")
 
 
-# (field, low, high, low inclusive): the remaining numeric fields, so a recipe cannot turn a check
-# off or a build into "no pairs" with a value out of range (floats are finite already: config.py).
+# (dotted field, low, high, low inclusive): the remaining numeric fields, so a recipe cannot turn a
+# check off or a build into "no pairs" with a value out of range (floats are finite already: config.py).
 _RANGES = (
-    ("sift_contrast", 0, None, True), ("sift_max_keypoints", 8, None, True), ("sift_ratio", 0, 1, False),
-    ("mask_erode_px", 0, None, True), ("lightglue_detection_threshold", 0, 1, True),
-    ("lightglue_filter_threshold", 0, 1, True), ("lightglue_depth_confidence", -1, 1, True),
-    ("lightglue_width_confidence", -1, 1, True), ("lightglue_max_side", 32, None, True),
-    ("lightglue_batch", 1, None, True), ("hybrid_min_sift_matches", 0, None, True), ("loftr_batch", 1, None, True),
-    ("loftr_min_conf", 0, 1, True), ("loftr_max_side", 32, None, True), ("verify_max_error_px", 0, None, False),
-    ("verify_min_inliers", 1, None, True), ("min_num_matches", 1, None, True), ("init_min_tri_angle", 0, 180, True),
-    ("init_max_forward_motion", 0, 1, False), ("init_min_num_inliers", 1, None, True),
-    ("abs_pose_min_num_inliers", 1, None, True), ("tri_min_angle", 0, 180, True),
-    ("filter_min_tri_angle", 0, 180, True), ("filter_max_reproj_error", 0, None, False),
-    ("visibility_window", 0, None, True), ("occlusion_window", 0, None, True),
-    ("occlusion_radius_px", 0, None, True), ("occlusion_margin", 0, None, True), ("occlusion_min_count", 1, None, True),
-    ("ransac_confidence", 0, 1, False), ("min_corr_per_pair", 1, None, True), ("max_corr_per_pair", 0, None, True),
+    ("mask_erode_px", 0, None, True), ("mapping.verify_max_error_px", 0, None, False),
+    ("mapping.verify_min_inliers", 1, None, True), ("mapping.min_num_matches", 1, None, True),
+    ("mapping.init_min_tri_angle", 0, 180, True), ("mapping.init_max_forward_motion", 0, 1, False),
+    ("mapping.init_min_num_inliers", 1, None, True), ("mapping.abs_pose_min_num_inliers", 1, None, True),
+    ("mapping.tri_min_angle", 0, 180, True), ("mapping.filter_min_tri_angle", 0, 180, True),
+    ("mapping.filter_max_reproj_error", 0, None, False), ("labels.visibility_window", 0, None, True),
+    ("labels.occlusion.window", 0, None, True), ("labels.occlusion.radius_px", 0, None, True),
+    ("labels.occlusion.margin", 0, None, True), ("labels.occlusion.min_count", 1, None, True),
+    ("labels.ransac_confidence", 0, 1, False), ("labels.min_corr_per_pair", 1, None, True),
+    ("labels.max_corr_per_pair", 0, None, True),
 )
 
+# Old flat key -> its dotted place in the nested config. The flat config had 93 fields: these, and the
+# ones that kept their place at the top (TOP_KEYS: domain, seed, device, mask, mask_erode_px, export_colmap,
+# refine_tracks, complete_tracks).
+_TABLES: dict[str, tuple[str, ...] | dict[str, str]] = {
+    "matching": {"matcher": "matcher", "weights": "weights", "cell_px": "cell_px",
+                 "hybrid_min_sift_matches": "hybrid_min_sift_matches", "hybrid_all_pairs": "hybrid_all_pairs",
+                 "auto_cpu_matcher": "auto_cpu_matcher", "auto_cpu_max_keypoints": "auto_cpu_max_keypoints"},
+    "matching.sift": ("contrast", "max_keypoints", "ratio", "mutual", "matching", "threads"),
+    "matching.lightglue": ("max_keypoints", "detection_threshold", "filter_threshold", "depth_confidence",
+                           "width_confidence", "max_side", "batch"),
+    "matching.loftr": ("allow_random", "download", "batch", "both_directions", "min_conf", "max_side"),
+    "pairs": {"window": "window", "long_gaps": "long_gaps", "long_gap_step": "long_gap_step"},
+    "mapping": {k: k for k in ("mapper", "init_focal_factor", "verify_max_error_px", "verify_min_inliers",
+                               "verify_threads", "verify_model", "min_num_matches", "init_min_tri_angle",
+                               "init_max_forward_motion", "init_min_num_inliers", "abs_pose_min_num_inliers",
+                               "tri_min_angle", "filter_min_tri_angle", "filter_max_reproj_error",
+                               "ba_global_frames_ratio", "ba_global_points_ratio", "ba_global_max_refinements",
+                               "retry_min_registered_ratio", "retry_focal_factors", "min_registered",
+                               "min_registered_ratio")},
+    "refine": ("patch_px", "max_shift_px", "min_ncc", "ba_max_error_px", "ba_function_tolerance"),
+    "complete": ("window", "max_shift_px", "min_ncc"),
+    "labels": {"max_gap": "max_gap", "visibility_window": "visibility_window",
+               "require_target_visibility": "require_target_visibility", "ransac_px": "ransac_px",
+               "ransac_confidence": "ransac_confidence", "affine_check_k": "affine_check_k",
+               "affine_check_px": "affine_check_px", "min_corr_per_pair": "min_corr_per_pair",
+               "max_corr_per_pair": "max_corr_per_pair", "label_threads": "threads"},
+    "labels.occlusion": ("window", "radius_px", "margin", "min_count"),
+    "intrinsics": {"camera": "camera", "fov_deg": "fov_deg", "intrinsics_policy": "policy",
+                   "max_aspect_dev": "max_aspect_dev", "max_principal_offset": "max_principal_offset",
+                   "max_distortion": "max_distortion", "max_pincushion": "max_pincushion",
+                   "refine_principal_point": "refine_principal_point"},
+    "intrinsics.shared_camera": {"shared_camera": "enabled", "shared_camera_clips": "clips",
+                                 "shared_camera_candidates": "candidates"},
+    "intrinsics.focal_check": ("factors", "max_spread"),
+}
 
-def _check_ranges(cfg: SfmConfig) -> None:
-    for name, lo, hi, lo_incl in _RANGES:
-        v = getattr(cfg, name)
-        ok = (v >= lo if lo_incl else v > lo) and (hi is None or v <= hi)
-        if not ok:
-            low = f"{'>=' if lo_incl else '>'} {lo}"
-            raise InputError(f"{name} must be {low}{f' and <= {hi}' if hi is not None else ''}, got {v}")
+
+def _flat_keys() -> dict[str, str]:
+    out: dict[str, str] = {}
+    for table, names in _TABLES.items():
+        # a tuple: the old key was the table's last name as a prefix (``occlusion_window``)
+        pairs = names.items() if isinstance(names, dict) else ((f"{table.rsplit('.', 1)[-1]}_{n}", n)
+                                                               for n in names)
+        for old, new in pairs:
+            out[old] = f"{table}.{new}"
+    return out
+
+
+FLAT_KEYS: dict[str, str] = _flat_keys()
+TOP_KEYS = ("domain", "seed", "device", "mask", "mask_erode_px", "export_colmap", "refine_tracks",
+            "complete_tracks")
+
+
+def _get(d: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        d = d[part]
+    return d
+
+
+def flat_dict(cfg: SfmConfig) -> dict[str, Any]:
+    """The config as the flat dict of before the nesting (``endomix.config.to_dict`` of the old
+    SfmConfig): the seed-cache and calibration keys hash it, so the same settings keep their keys."""
+    from endomix.config import to_dict
+
+    nested = to_dict(cfg)
+    return {**{k: nested[k] for k in TOP_KEYS}, **{old: _get(nested, new) for old, new in FLAT_KEYS.items()}}
+
+
+def is_flat(d: Any) -> bool:
+    """A config dict in the flat layout of before the nesting (an older build's record)."""
+    return isinstance(d, dict) and any(k in FLAT_KEYS for k in d)
+
+
+def nest_flat(d: dict[str, Any]) -> dict[str, Any]:
+    """An old flat config dict in the nested layout (keys it does not know are kept at the top)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        target, parts = out, FLAT_KEYS.get(k, k).split(".")
+        for part in parts[:-1]:
+            target = target.setdefault(part, {})
+        target[parts[-1]] = v
+    return out

@@ -5,7 +5,7 @@ images, or a sequence in Liu et al.'s ddl layout), scaled to the build's ``--siz
 (:func:`~endomix.labels.sfm.model_io.scale_model`) and labelled by the same
 :func:`~endomix.labels.sfm.labels.label_model` as a clip we reconstruct ourselves: the same
 back-projection, visibility, occlusion, FOV, RANSAC and affine checks and the same pair rule
-(``max_gap``), into the same shards (one model per shard). Track refinement and completion are
+(``labels.max_gap``), into the same shards (one model per shard). Track refinement and completion are
 options (off unless asked for: they move the reference's observations and points); the reference's
 camera is held fixed in their bundle adjustment. The provenance says which model the labels came from
 (``provenance["imported_model"]``, with the SHA-256 of its files).
@@ -24,9 +24,9 @@ import numpy as np
 from endomix.config import to_dict
 from endomix.errors import InputError
 from endomix.geometry import erode_mask
-from endomix.labels.sfm.build import ClipResult
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.model_io import ImportedModel, read_model, scale_model
+from endomix.labels.sfm.pipeline import ClipResult
 
 log = logging.getLogger(__name__)
 
@@ -88,20 +88,23 @@ def import_clip(imported: ImportedModel, cfg: SfmConfig, size: int | str | None,
     if cfg.refine_tracks:
         from endomix.labels.sfm.refine import refine_model
 
-        model, refinement = refine_model(model, frames, eroded, cfg, True, None)
+        model, refinement = refine_model(model, frames, eroded, cfg.refine, True, None, cfg.labels.threads,
+                                         cfg.device)
     if cfg.complete_tracks:
         from endomix.labels.sfm.complete import complete_model
 
-        model, completion = complete_model(model, frames, eroded, cfg, True, None)
-    labels = label_model(model, eroded, cfg, seed, rng)
+        model, completion = complete_model(model, frames, eroded, cfg.complete, cfg.refine, cfg.labels, True, None,
+                                           cfg.device)
+    labels = label_model(model, eroded, cfg.labels, seed, rng)
     t2 = time.perf_counter()
     if len(labels.pairs) == 0:
         raise InputError(f"{prov_in.get('path')}: {len(model.frame_ids)} posed frames but no pair kept >= "
-                         f"{cfg.min_corr_per_pair} correspondences after the visibility, occlusion and RANSAC checks")
+                         f"{cfg.labels.min_corr_per_pair} correspondences after the visibility, occlusion and RANSAC "
+                         "checks")
     log.info("%s: imported %s model, %d frames, %d points; read %.1f s, tracks and labels %.1f s", cid,
              prov_in.get("format"), len(model.frame_ids), len(model.points3D), t1 - t0, t2 - t1)
     n_reg, n_all = int(len(model.frame_ids)), len(frames)
-    prior = focal_prior(mask, cfg.fov_deg)
+    prior = focal_prior(mask, cfg.intrinsics.fov_deg)
     intrinsics = {"prior": prior.to_dict(), "policy": "imported", "reasons": [], "suspect": False,
                   "focal": float(model.K[0, 0]), "status": "imported", "camera_source": "imported"}
     quality = {
@@ -154,7 +157,8 @@ def build_from_models(models: list[str | Path], out: str | Path, cfg: SfmConfig,
     Each model is read once here, so a bad one fails before the build with one line naming its file;
     the units carry the SHA-256 of the model's files, so a changed model is a different build.
     """
-    from endomix.labels.sfm.build import record_intrinsics
+    from endomix.labels.sfm.build import upgrade_flat_build_key
+    from endomix.labels.sfm.intrinsics import record_intrinsics
     from endomix.shards.builder import BuildSpec, build_dataset
 
     if images is not None and len(models) > 1:
@@ -171,6 +175,7 @@ def build_from_models(models: list[str | Path], out: str | Path, cfg: SfmConfig,
         raise InputError(f"two models would be clip {dup!r}; pass each model once (or rename a folder)")
     spec = BuildSpec(command="build-sfm --from-model", config={**to_dict(cfg), "size": size}, seed=cfg.seed,
                      units_per_shard=1, encoding="png")
+    upgrade_flat_build_key(Path(out), spec.config)  # a resumed build of before the config was nested
     man = build_dataset(out, units, produce_imported, {"sfm": cfg, "size": size}, spec, executor,
                         extra_manifest={"imported_models": [{"clip": u["id"], "path": u["path"],
                                                              "format": u["format"], "files": u["files"]}

@@ -16,19 +16,43 @@ prior (docs/sfm.md, "Intrinsics"):
   pinhole camera SIMPLE_RADIAL trades focal against distortion: f 32% too long with k = 0.42, a rim
   pushed 52% outwards, at a normal reprojection error (docs/sfm.md, "Intrinsics").
 
-The checks return the reasons a camera fails them; what to do about it is the builder's choice.
+The checks return the reasons a camera fails them. :func:`trust_intrinsics` acts on them (re-map
+with SIMPLE_PINHOLE, or PINHOLE fixed at the prior, or flag), :func:`focal_check` asks whether a clip
+determines its focal at all, :func:`drop_confounded_distortion` and :func:`refine_principal_point`
+are the last steps of a self-calibrated camera, and :func:`record_intrinsics` puts every clip's camera
+and its trust into the dataset's manifest. Their settings are the ``[build_sfm.intrinsics]`` table
+(:class:`~endomix.labels.sfm.config.IntrinsicsConfig`); the re-mappings use ``[build_sfm.mapping]``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+import shutil
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from endomix.labels.sfm.colmap import distort_normalized
+from endomix.errors import InputError
+from endomix.labels.sfm.colmap import CameraSpec, SparseModel, distort_normalized, reconstruct
+from endomix.labels.sfm.config import FocalCheckConfig, IntrinsicsConfig, MappingConfig
 from endomix.labels.sfm.fov_range import DEFAULT_FOV_DEG, parse_fov_range
 
-__all__ = ["DEFAULT_FOV_DEG", "FocalPrior", "IntrinsicsLimits", "check_intrinsics", "focal_prior", "parse_fov_range"]
+__all__ = ["CALIBRATED", "DEFAULT_FOV_DEG", "FIXED", "FocalPrior", "IntrinsicsLimits", "check_intrinsics",
+           "drop_confounded_distortion", "focal_check", "focal_prior", "intrinsics_limits", "parse_fov_range",
+           "record_intrinsics", "refine_principal_point", "trust_intrinsics"]
+
+log = logging.getLogger(__name__)
+
+# intrinsics statuses whose camera was held fixed in mapping (and stays fixed in track refinement)
+FIXED = ("given", "fixed_at_prior", "shared")
+# the intrinsics statuses whose camera was refined from this clip's own matches and passed the
+# prior's checks (docs/sfm.md, "Intrinsics"); fixed_at_prior and suspect cameras carry no
+# calibration to share
+CALIBRATED = ("self_calibrated", "remapped_pinhole", "pinhole_focal_check")
+
 
 @dataclass(frozen=True)
 class FocalPrior:
@@ -78,6 +102,11 @@ class IntrinsicsLimits:
     max_pincushion: float = 0.1
 
 
+def intrinsics_limits(cfg: IntrinsicsConfig) -> IntrinsicsLimits:
+    """The limits of the ``[build_sfm.intrinsics]`` table."""
+    return IntrinsicsLimits(cfg.max_aspect_dev, cfg.max_principal_offset, cfg.max_distortion, cfg.max_pincushion)
+
+
 def check_intrinsics(K: np.ndarray, model: str, dist: np.ndarray, width: int, height: int,
                      prior: FocalPrior, limits: IntrinsicsLimits) -> list[str]:
     """Why the camera ``(K, model, dist)`` is implausible for this clip; empty when it is not."""
@@ -107,3 +136,216 @@ def check_intrinsics(K: np.ndarray, model: str, dist: np.ndarray, width: int, he
                            f"{np.max(np.abs(moved)):.0%} of its radius (limits: {limits.max_distortion:.0%}, "
                            f"outwards {limits.max_pincushion:.0%})")
     return reasons
+
+
+def _kept(exp: Path | None, export_dir: str | Path | None) -> None:
+    """A re-mapping's COLMAP export replaces the clip's (it is kept)."""
+    if exp is not None:
+        shutil.rmtree(export_dir, ignore_errors=True)
+        exp.rename(export_dir)
+
+
+def _beside(export_dir: str | Path | None, suffix: str) -> Path | None:
+    """Where a re-mapping is exported until it is kept: next to the clip's export."""
+    return None if export_dir is None else Path(export_dir).with_name(Path(export_dir).name + suffix)
+
+
+def trust_intrinsics(model: SparseModel, graph: Any, camera: CameraSpec, prior: FocalPrior, cfg: IntrinsicsConfig,
+                     mapping: MappingConfig, seed: int, need: int, export_dir: str | Path | None,
+                     frames: list[np.ndarray] | None = None) -> tuple[SparseModel, dict[str, Any]]:
+    """Check a self-calibrated camera against the prior; never keep an implausible one silently.
+
+    Returns the model to label and the record stored as ``quality["intrinsics"]``: ``status`` is
+    ``given`` (``--camera`` known intrinsics), ``self_calibrated`` (within the prior),
+    ``remapped_pinhole`` (out of range; re-mapped with a SIMPLE_PINHOLE camera, focal refined from the
+    prior's middle field of view, and that one is plausible), ``fixed_at_prior`` (re-mapped with
+    PINHOLE intrinsics fixed at that focal and the image centre) or ``suspect`` (out of range and
+    kept: ``policy = "flag"``, or no re-mapping worked); ``reasons`` says what was out of range and
+    why each re-mapping was not kept. The re-mappings run with ``mapping`` (the clip's own mapping's
+    settings).
+    """
+    w, h = model.width, model.height
+    info: dict[str, Any] = {"prior": prior.to_dict(), "policy": cfg.policy, "reasons": [], "suspect": False}
+    info["focal"] = float(model.K[0, 0])
+    if camera.fixed:
+        return model, {**info, "status": "given"}
+    limits = intrinsics_limits(cfg)
+    reasons = check_intrinsics(model.K, model.camera_model, model.dist, w, h, prior, limits)
+    if not reasons:
+        return model, {**info, "status": "self_calibrated"}
+    first = {"model": model.camera_model, "K": model.K.tolist(), "dist": model.dist.tolist(),
+             "registered_frames": int(len(model.frame_ids))}
+    info.update(reasons=reasons, self_calibrated=first)
+    log.warning("implausible self-calibration (%s)", "; ".join(reasons))
+    if cfg.policy == "flag":
+        return model, {**info, "status": "suspect", "suspect": True}
+    # First a SIMPLE_PINHOLE camera (one focal, square pixels, no distortion to trade against the
+    # focal) self-calibrated from the prior's middle focal; if that is implausible too, PINHOLE fixed
+    # at that focal.
+    fc = prior.f_centre
+    K0 = np.array([[fc, 0.0, (w - 1) / 2.0], [0.0, fc, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    ids = np.arange(len(graph.keypoints))
+    tries = [("remapped_pinhole", CameraSpec("SIMPLE_PINHOLE"),
+              replace(mapping, init_focal_factor=fc / max(w, h), retry_focal_factors=())),
+             ("fixed_at_prior", CameraSpec("PINHOLE", K0), mapping)]
+    for status, spec, c in tries:
+        # the COLMAP export is replaced only by a re-mapping that is kept
+        exp = _beside(export_dir, f".{status}")
+        try:
+            m = reconstruct(graph, ids, w, h, spec, c, seed, exp, frames)  # frames: point colours
+            again = [] if spec.fixed else check_intrinsics(m.K, m.camera_model, m.dist, w, h, prior, limits)
+            if len(m.frame_ids) < need:
+                again = [f"registered {len(m.frame_ids)} frames (need {need})"]
+        except InputError as exc:
+            again = [str(exc)]
+        if not again:
+            _kept(exp, export_dir)
+            return m, {**info, "status": status, "focal": float(m.K[0, 0])}
+        if exp is not None:
+            shutil.rmtree(exp, ignore_errors=True)
+        info["reasons"].append(f"{status}: " + "; ".join(again))
+    return model, {**info, "status": "suspect", "suspect": True}
+
+
+def focal_check(graph: Any, frames: list[np.ndarray], need: int, cfg: FocalCheckConfig, mapping: MappingConfig,
+                seed: int, clip_id: str = "") -> dict[str, Any]:
+    """Does the clip determine its focal? Map it again (mapping only, same matches and seed) with a
+    SIMPLE_PINHOLE camera self-calibrated from each of ``cfg.factors`` x max(W, H).
+
+    One focal, no distortion to trade it against, independent starts: on a clip that constrains the
+    focal they agree (the simulator's 40-frame 256 px clip: 86.2-86.5 px from 1.2, 0.6 and 0.35, the
+    truth 86.9), on one that does not they scatter (a 35-frame real sinus clip: 152-941 px; docs/sfm.md,
+    "Focal check"). Returns the focals of the attempts that registered ``need`` frames, their median
+    and ``spread`` (max / min - 1), and ``determined``: at least two such attempts within
+    ``cfg.max_spread``. `endomix audit` compares the clip's final focal with ``median``.
+    """
+    h, w = frames[0].shape[:2]
+    t0 = time.perf_counter()
+    tries = []
+    for factor in cfg.factors:
+        c = replace(mapping, init_focal_factor=float(factor), retry_focal_factors=())
+        try:
+            m = reconstruct(graph, np.arange(len(frames)), w, h, CameraSpec("SIMPLE_PINHOLE"), c, seed)
+            tries.append({"init_focal_factor": float(factor), "registered": int(len(m.frame_ids)),
+                          "focal": float(m.K[0, 0]), "mean_reprojection_error": float(m.mean_reprojection_error)})
+        except InputError as exc:
+            tries.append({"init_focal_factor": float(factor), "registered": 0, "focal": None, "reason": str(exc)})
+    f = np.array([t["focal"] for t in tries if t["focal"] is not None and t["registered"] >= need])
+    out: dict[str, Any] = {"model": "SIMPLE_PINHOLE", "attempts": tries, "max_spread": cfg.max_spread,
+                           "focals": f.tolist(), "median": float(np.median(f)) if len(f) else None,
+                           "spread": float(f.max() / f.min() - 1.0) if len(f) >= 2 and f.min() > 0 else None}
+    out["determined"] = bool(out["spread"] is not None and out["spread"] <= cfg.max_spread)
+    log.info("%s: focal check (SIMPLE_PINHOLE from %s x max(W, H)): %s px, %s (%.1f s)", clip_id,
+             ", ".join(f"{x:g}" for x in cfg.factors), ", ".join(f"{x:.1f}" for x in f) or "none",
+             "determined" if out["determined"] else "NOT determined by the clip", time.perf_counter() - t0)
+    return out
+
+
+def drop_confounded_distortion(graph: Any, frames: list[np.ndarray], need: int, model: SparseModel,
+                               info: dict[str, Any], cfg: FocalCheckConfig, mapping: MappingConfig, seed: int,
+                               export_dir: str | Path | None,
+                               clip_id: str = "") -> tuple[SparseModel, dict[str, Any]]:
+    """A self-calibrated distortion that only moves the focal: re-map with SIMPLE_PINHOLE.
+
+    When the focal check (``info["focal_check"]``) agrees on a pinhole focal (``determined``) and the
+    distorted camera's focal lies more than ``cfg.max_spread`` from it while the pinhole attempts
+    reproject as well (mean error at most ``1 + max_spread`` times the distorted model's), the
+    distortion parameter was traded against the focal rather than measured (a real sinus clip, already
+    undistorted: SIMPLE_RADIAL 100 px with k = -0.06 against the pinhole's 121-128 px and the
+    reference's 135; docs/sfm.md, "Focal check"). The clip is then mapped with SIMPLE_PINHOLE from
+    the initial focal of the check's attempt nearest the median (the same mapping again: mapping is
+    seeded; started from the median itself it diverged to 1432 px on that clip), status
+    ``pinhole_focal_check``, its focal refined as usual.
+    """
+    chk = info["focal_check"]
+    tol = cfg.max_spread
+    if not chk["determined"] or abs(float(model.K[0, 0]) / chk["median"] - 1.0) <= tol:
+        return model, info
+    errs = [t["mean_reprojection_error"] for t in chk["attempts"]
+            if t["focal"] is not None and t["registered"] >= need]
+    if not errs or min(errs) > (1.0 + tol) * float(model.mean_reprojection_error):
+        return model, info  # the distortion explains the data better: kept, and the audit flags the focal
+    h, w = frames[0].shape[:2]
+    # the check's own attempt nearest the median, mapped again (same factor and seed: the same model)
+    ok = [t for t in chk["attempts"] if t["focal"] is not None and t["registered"] >= need]
+    pick = min(ok, key=lambda t: abs(t["focal"] - chk["median"]))
+    c = replace(mapping, init_focal_factor=pick["init_focal_factor"], retry_focal_factors=())
+    exp = _beside(export_dir, ".pinhole")
+    why = (f"{model.camera_model} focal {model.K[0, 0]:.1f} px (distortion {np.round(model.dist, 4).tolist()}) is "
+           f"{model.K[0, 0] / chk['median'] - 1:+.0%} from the focal check's {chk['median']:.1f} px at the same "
+           f"reprojection error: distortion traded against the focal")
+    try:
+        m = reconstruct(graph, np.arange(len(frames)), w, h, CameraSpec("SIMPLE_PINHOLE"), c, seed, exp, frames)
+    except InputError as exc:
+        m, again = None, str(exc)
+    else:
+        again = "" if len(m.frame_ids) >= need else f"registered {len(m.frame_ids)} frames (need {need})"
+    if again:
+        if exp is not None:
+            shutil.rmtree(exp, ignore_errors=True)
+        return model, {**info, "reasons": [*info["reasons"], f"{why}; SIMPLE_PINHOLE re-mapping not kept: {again}"]}
+    _kept(exp, export_dir)
+    log.warning("%s: %s; re-mapped with SIMPLE_PINHOLE: focal %.1f px", clip_id, why, m.K[0, 0])
+    first = {"model": model.camera_model, "K": model.K.tolist(), "dist": model.dist.tolist(),
+             "registered_frames": int(len(model.frame_ids))}
+    return m, {**info, "status": "pinhole_focal_check", "focal": float(m.K[0, 0]), "self_calibrated": first,
+               "reasons": [*info["reasons"], why]}
+
+
+def refine_principal_point(model: SparseModel, frames: list[np.ndarray], prior: FocalPrior, info: dict[str, Any],
+                           cfg: IntrinsicsConfig, ba_max_error_px: float, export_dir: str | Path | None,
+                           clip_id: str = "") -> tuple[SparseModel, dict[str, Any]]:
+    """``refine_principal_point``: bundle-adjust once more with the principal point free (observations
+    beyond ``ba_max_error_px`` removed, as in track refinement); kept when the camera still passes the
+    prior's checks (``max_principal_offset`` included)."""
+    from endomix.labels.sfm.colmap import bundle_adjust
+
+    exp = _beside(export_dir, ".pp")
+    if exp is not None:
+        shutil.rmtree(exp, ignore_errors=True)
+        shutil.copytree(export_dir, exp, symlinks=True)
+    m = bundle_adjust(model, model.track_xy, False, ba_max_error_px, export_dir=exp, frames=frames,
+                      refine_principal_point=True)
+    bad = check_intrinsics(m.K, m.camera_model, m.dist, m.width, m.height, prior, intrinsics_limits(cfg))
+    rec = {"K_before": model.K.tolist(), "K_after": m.K.tolist(), "kept": not bad, "reasons": bad}
+    if bad:
+        if exp is not None:
+            shutil.rmtree(exp, ignore_errors=True)
+        return model, {**info, "principal_point": rec}
+    _kept(exp, export_dir)
+    log.info("%s: principal point refined: (%.1f, %.1f) -> (%.1f, %.1f), focal %.1f -> %.1f px", clip_id,
+             model.K[0, 2], model.K[1, 2], m.K[0, 2], m.K[1, 2], model.K[0, 0], m.K[0, 0])
+    return m, {**info, "focal": float(m.K[0, 0]), "principal_point": rec}
+
+
+def record_intrinsics(out: Path, man: dict[str, Any]) -> dict[str, Any]:
+    """Add each clip's camera and its trust (``quality["intrinsics"]``) to the manifest.
+
+    ``manifest["intrinsics"][clip_id]`` holds status, suspect, focal (px), reasons and where the camera
+    came from (``camera_source``: ``shared``, with ``video`` and ``calibration_clips``; ``per_clip``;
+    ``per_clip_fallback``; ``given``); ``manifest["suspect_clips"]`` lists the clips whose camera is
+    not trusted.
+    """
+    import json
+
+    from endomix.shards.format import MANIFEST_NAME
+    from endomix.shards.reader import open_shard
+
+    cams: dict[str, Any] = {}
+    for s in man["shards"]:
+        with open_shard(out / s["file"]) as f:
+            for cid in f["clips"]:
+                g = f["clips"][cid]
+                intr = json.loads(g.attrs.get("quality", "{}")).get("intrinsics")
+                if intr is None:
+                    continue
+                cams[cid] = {"status": intr["status"], "suspect": bool(intr["suspect"]),
+                             "focal": float(g["K"][0][0, 0]) if "K" in g else None, "reasons": intr["reasons"],
+                             # older shards predate the shared camera: each clip had its own
+                             "camera_source": intr.get("camera_source", "per_clip"),
+                             "video": intr.get("video"), "calibration_clips": intr.get("calibration_clips")}
+    man = {**man, "intrinsics": cams, "suspect_clips": sorted(c for c, v in cams.items() if v["suspect"])}
+    from endomix.paths import atomic_write
+
+    atomic_write(out / MANIFEST_NAME, json.dumps(man, indent=2, sort_keys=True), out / (MANIFEST_NAME + ".tmp"))
+    return man

@@ -9,9 +9,9 @@ frame as the source) a 3D point becomes a correspondence when it is
    depth fixed by small forward baselines, and its projection into a distant t drifts (on the
    simulator: median 2.6 px against 0.7 px at a gap of 20 frames, 192 px images);
 3. *not occluded* in t, nor in s: the frame's sparse z-buffer (every point observed within
-   ``+- occlusion_window`` of the frame, projected into it) holds fewer than ``occlusion_min_count``
-   points within ``occlusion_radius_px`` pixels (at 384 px, scaled with the clip's larger side:
-   :func:`occlusion_radius`) that are nearer by more than ``occlusion_margin``
+   ``+- occlusion.window`` of the frame, projected into it) holds fewer than ``occlusion.min_count``
+   points within ``occlusion.radius_px`` pixels (at 384 px, scaled with the clip's larger side:
+   :func:`occlusion_radius`) that are nearer by more than ``occlusion.margin``
    (relative z-depth). One is enough by default since track completion made the z-buffer dense
    and photometrically checked; counting 2 or more keeps one badly triangulated point from hiding a
    whole neighbourhood (the default before, and in pipelines/sfm_fast.toml);
@@ -42,7 +42,7 @@ from scipy.spatial import cKDTree
 from endomix.geometry import inside_mask, project, transform
 from endomix.labels.sfm import colmap
 from endomix.labels.sfm.colmap import SparseModel
-from endomix.labels.sfm.config import SfmConfig
+from endomix.labels.sfm.config import LabelConfig
 from endomix.labels.sfm.pairs import label_pairs
 from endomix.shards.format import OBSERVED_SOURCE, OBSERVED_TARGET
 
@@ -181,7 +181,7 @@ def occlusion_radius(radius_at_384: float, width: int, height: int) -> float:
     return float(radius_at_384) * max(width, height) / 384.0
 
 
-def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: SfmConfig) -> FrameView:
+def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: LabelConfig) -> FrameView:
     """Project every point into registered frame ``index`` and apply visibility and occlusion."""
     fid = int(model.frame_ids[index])
     pc = transform(model.cam_from_world[index], model.points3D)
@@ -192,12 +192,13 @@ def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: SfmConfig)
     inside[finite] = inside_mask(mask, xy[finite])
     tp = model.track_point
     n = len(model.points3D)
+    occ_cfg = cfg.occlusion
     visible = observed_near(tp, model.track_frames, n, fid, cfg.visibility_window)
-    buf = observed_near(tp, model.track_frames, n, fid, cfg.occlusion_window) & finite & inside
+    buf = observed_near(tp, model.track_frames, n, fid, occ_cfg.window) & finite & inside
     cand = np.flatnonzero(finite & inside)
-    occ = occluded(xy[cand], z[cand], xy[buf], z[buf], occlusion_radius(cfg.occlusion_radius_px, model.width,
-                                                                          model.height), cfg.occlusion_margin,
-                   cfg.occlusion_min_count)
+    occ = occluded(xy[cand], z[cand], xy[buf], z[buf], occlusion_radius(occ_cfg.radius_px, model.width,
+                                                                          model.height), occ_cfg.margin,
+                   occ_cfg.min_count)
     usable = np.zeros(n, bool)
     usable[cand[~occ]] = True
     return FrameView(xy, xy_pin, z, usable, visible)
@@ -246,7 +247,7 @@ def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float) -> np.nda
     return np.linalg.norm(xt - pred, axis=1) > px
 
 
-def _pair_labels(va: FrameView, vb: FrameView, cfg: SfmConfig, seed: int) -> tuple[np.ndarray, int, int, int]:
+def _pair_labels(va: FrameView, vb: FrameView, cfg: LabelConfig, seed: int) -> tuple[np.ndarray, int, int, int]:
     """Point ids labelled in one pair (checks 2-5 of the module docstring), with the candidates,
     RANSAC inliers and affine drops counted."""
     vis = va.visible & vb.visible if cfg.require_target_visibility else va.visible
@@ -262,11 +263,11 @@ def _pair_labels(va: FrameView, vb: FrameView, cfg: SfmConfig, seed: int) -> tup
     return ids, n_cand, n_inl, n_aff
 
 
-def label_model(model: SparseModel, mask: np.ndarray, cfg: SfmConfig, seed: int,
+def label_model(model: SparseModel, mask: np.ndarray, cfg: LabelConfig, seed: int,
                 rng: np.random.Generator | None = None) -> LabelResult:
     """Labels for every registered pair up to ``cfg.max_gap`` apart (see the module docstring).
 
-    Pairs are labelled in ``cfg.label_threads`` threads: each pair's checks depend on that pair
+    Pairs are labelled in ``cfg.threads`` threads: each pair's checks depend on that pair
     alone (its RANSAC seeded with ``seed + pair index``; OpenCV's RNG is per thread) and the
     results are gathered in pair order, so the labels are the same bytes as in one thread.
     """
@@ -275,7 +276,7 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: SfmConfig, seed: int,
     cand_pairs = label_pairs(model.frame_ids, cfg.max_gap)
     pairs, corrs, pids = [], [], []
     n_cand = n_inl = n_aff = dropped = 0
-    with ThreadPoolExecutor(max(1, cfg.label_threads)) as ex:
+    with ThreadPoolExecutor(max(1, cfg.threads)) as ex:
         views = list(ex.map(lambda i: frame_view(model, i, mask, cfg), range(len(model.frame_ids))))
         found = ex.map(lambda p: _pair_labels(views[cand_pairs[p, 0]], views[cand_pairs[p, 1]], cfg, seed + p),
                        range(len(cand_pairs)))

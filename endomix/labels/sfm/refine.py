@@ -13,7 +13,7 @@ other frame by an affine ECC (``cv2.findTransformECC``: zero-mean normalised cor
 moving endoscope light's gain and offset do not bias it) started from the affine map that the
 reconstruction predicts there (fitted to the projections of the point's nearest 3D neighbours). The
 aligned position of the reference's centre becomes the observation. An alignment that fails, ends
-below ``refine_min_ncc`` correlation or moves the observation more than ``refine_max_shift_px``
+below ``refine.min_ncc`` correlation or moves the observation more than ``refine.max_shift_px``
 keeps the original observation. All observations of a track then mark the reference's surface
 point, the patch-based analogue of Pixel-Perfect SfM's featuremetric keypoint adjustment (Lindenberger
 et al., 2021). The caller re-runs bundle adjustment with the refined observations
@@ -37,13 +37,14 @@ from endomix.geometry import transform
 from endomix.labels.sfm import colmap
 from endomix.labels.sfm.align import AlignSettings, align_many
 from endomix.labels.sfm.colmap import SparseModel
+from endomix.labels.sfm.config import RefineConfig
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class RefineSettings:
-    """How observations are aligned (the ``refine_*`` fields of SfmConfig)."""
+    """How observations are aligned (from :class:`~endomix.labels.sfm.config.RefineConfig`)."""
 
     patch_px: int = 17          # odd side of the reference patch
     neighbours: int = 12        # 3D neighbours whose projections give the initial affine map
@@ -250,18 +251,19 @@ def scaled_patch(patch_px_at_384: int, size: int) -> int:
     return max(11, p)
 
 
-def refine_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray, cfg, fixed_intrinsics: bool,
-                 export_dir=None) -> tuple[SparseModel, dict]:
+def refine_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray, cfg: RefineConfig,
+                 fixed_intrinsics: bool, export_dir=None, threads: int = 2,
+                 device: str = "auto") -> tuple[SparseModel, dict]:
     """The ``refine_tracks`` stage of build-sfm: refine every track's observations, then bundle-adjust
     the model with them (``colmap.bundle_adjust``). ``frames`` are indexed by clip frame index, ``mask``
-    is the eroded FOV mask, ``cfg`` an SfmConfig. Returns the adjusted model and the stage's figures."""
-    s = RefineSettings(patch_px=scaled_patch(cfg.refine_patch_px, max(model.width, model.height)),
-                       max_shift_px=cfg.refine_max_shift_px, min_ncc=cfg.refine_min_ncc,
-                       threads=cfg.label_threads, device=cfg.device)
+    is the eroded FOV mask; the alignments run in ``threads`` threads on ``device``. Returns the
+    adjusted model and the stage's figures."""
+    s = RefineSettings(patch_px=scaled_patch(cfg.patch_px, max(model.width, model.height)),
+                       max_shift_px=cfg.max_shift_px, min_ncc=cfg.min_ncc, threads=threads, device=device)
     res = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, s)
-    out = colmap.bundle_adjust(model, res.xy, fixed_intrinsics, cfg.refine_ba_max_error_px,
+    out = colmap.bundle_adjust(model, res.xy, fixed_intrinsics, cfg.ba_max_error_px,
                                export_dir=export_dir, frames=frames,
-                               function_tolerance=cfg.refine_ba_function_tolerance)
+                               function_tolerance=cfg.ba_function_tolerance)
     stats = {**res.stats, "points_before": int(len(model.points3D)), "points_after": int(len(out.points3D)),
              "reprojection_error_before": float(model.mean_reprojection_error),
              "reprojection_error_after": float(out.mean_reprojection_error)}
