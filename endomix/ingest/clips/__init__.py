@@ -10,13 +10,15 @@ index ``clips.json`` is written last, atomically. Re-running the same command sk
 Modules: ``config`` (:class:`ClipConfig`, the output size); ``layout`` (reading the layout:
 :class:`Clip`, :func:`load_clip`, :func:`find_clips`); ``inputs`` (expanding and naming the inputs);
 ``timing`` (the timing pass and the resampling plan); ``write`` (the writing pass); ``report``
-(:class:`ClipReport`); ``make`` (:func:`make_clips`). This package re-exports their public names.
+(:class:`ClipReport`); ``make`` (:func:`make_clips`); ``raw`` (:func:`clips_from_raw`: a labelling
+command's raw inputs clipped first). This package re-exports their public names.
 """
 
 from endomix.ingest.clips.config import ClipConfig, output_size, parse_size
 from endomix.ingest.clips.inputs import expand_inputs
 from endomix.ingest.clips.layout import CLIP_SCHEMA, CLIPS_SCHEMA, SCHEMA_VERSION, Clip, find_clips, load_clip
 from endomix.ingest.clips.make import make_clips
+from endomix.ingest.clips.raw import clips_from_raw
 from endomix.ingest.clips.report import ClipReport
 from endomix.ingest.clips.timing import ANALYSIS_LONG_SIDE, resample_plan
 
@@ -28,6 +30,7 @@ __all__ = [
     "ClipConfig",
     "ClipReport",
     "SCHEMA_VERSION",
+    "clips_from_raw",
     "expand_inputs",
     "find_clips",
     "load_clip",

@@ -9,7 +9,8 @@ with the same matcher settings and removed when the clip's shard is complete unl
 
 The jobs around it have their own modules: ``seed`` (the seed matcher and its device, the seed
 stage), ``seed_cache``, ``pipeline`` (one clip), ``intrinsics`` (trusting the camera, recording it),
-``shared_camera`` (one camera per video). Their public names used by the CLI, tests and benchmarks are re-exported here.
+``shared_camera`` (one camera per video) and ``endomix.ingest.clips.raw`` (videos and image folders
+clipped first). Their public names used by the CLI, tests and benchmarks are re-exported here.
 """
 
 from __future__ import annotations
@@ -125,10 +126,10 @@ def _build_sfm(clips: list[str | Path], out: Path, cfg: SfmConfig, executor: Exe
     ``executor.pipeline`` matches the next clip(s) into their caches in ``workers - 1`` side
     processes while this one is mapped; it needs the cache, and writes the same bytes.
     """
-    from endomix.ingest.clips import find_clips, load_clip
+    from endomix.ingest.clips import clips_from_raw, find_clips, load_clip
     from endomix.shards.builder import BuildSpec, build_dataset
 
-    paths = find_clips(clips_from_raw(clips, Path(out), cfg.mask))
+    paths = find_clips(clips_from_raw(clips, Path(out) / "clips", cfg.mask))
     units, loaded = [], []
     for p in paths:
         c = load_clip(p)
@@ -206,37 +207,3 @@ def _refuse_other_build(out: Path, spec: Any) -> None:
         older = " (recorded by an older EndoMix, in the flat config layout)" if is_flat(old.get("config")) else ""
         raise InputError(f"{out} holds a build with different inputs or settings{older}; use a new --out "
                          "folder or delete this one")
-
-
-def clips_from_raw(inputs: list[str | Path], out: Path, mask: str | None = None) -> list[str | Path]:
-    """Inputs as clip folders or clips roots: a video or an image folder is clipped first (with the
-    known FOV ``mask`` as its clips' ``fov_mask.png`` when one is given).
-
-    A video is cut into clips of the default length (``endomix clip``'s defaults, the tail kept); an
-    image folder becomes one clip of all its frames (one sequence; docs/clips.md "Image folders").
-    The clips go to ``OUT/clips/`` (resumable like any ``endomix clip`` run).
-    """
-    from endomix.ingest.clips import ClipConfig, make_clips
-    from endomix.ingest.decode import VIDEO_EXTS, frame_files
-
-    out_list: list[str | Path] = []
-    for raw in inputs:
-        p = Path(raw)
-        is_clip = (p / "clip.json").is_file() or (p / "clips.json").is_file()
-        if is_clip or (p.is_dir() and any((c / "clip.json").is_file() for c in p.iterdir() if c.is_dir())):
-            out_list.append(p)
-            continue
-        if p.is_file() and p.suffix.lower() in VIDEO_EXTS:
-            cfg = ClipConfig(keep_tail=True, mask=mask)
-        elif p.is_dir() and (n := len(frame_files(p).frames)):
-            cfg = ClipConfig(seconds=n / ClipConfig.fps, keep_tail=True, mask=mask)
-        else:
-            out_list.append(p)  # find_clips says what is wrong with it
-            continue
-        rep = make_clips([p], out / "clips", cfg, command="build-sfm")
-        if rep.failures:
-            raise InputError(f"{p}: could not cut it into clips: {rep.failures[0]['error']}")
-        out_list.extend(out / "clips" / c for c in rep.clips)
-        log.info("%s: %d clip(s) in %s (%s)", p, len(rep.clips), out / "clips",
-                 "one sequence" if p.is_dir() else f"{cfg.seconds:g} s each")
-    return out_list
