@@ -9,6 +9,11 @@ Every float must be finite (TOML and the command line both accept ``nan`` and ``
 would pass every ``x < lo`` range check and poison the build or the training) unless its field
 says ``field(..., metadata={"allow_inf": True})``; ``nan`` is never accepted. A recipe read by
 section may only hold the tables EndoMix knows, so a misspelled ``[build_sfmm]`` is refused.
+
+Nested dataclasses are TOML sub-tables (``[build_sfm.refine]``). Overrides reach into them by dotted
+keys (``labels.max_gap``: :func:`merge`, and :func:`override` for a config in code). A config whose
+keys moved into sub-tables gives ``moved_key(key) -> "table.name"``, so an old key is refused with
+its new place in one line.
 """
 
 from __future__ import annotations
