@@ -156,7 +156,8 @@ def train_data(o: Path, arm: str) -> tuple[str, ...]:
 def train_step(o: Path, arm: str, seed: int, warp: bool, steps: int | None) -> Step:
     name = run_name(arm, seed, warp)
     argv = ("train", "--config", str(REPO / "pipelines" / f"experiment_{arm}.toml"), "--data", *train_data(o, arm),
-            "--val", f"{o}/val/depth", f"{o}/val/synthetic", "--out", f"{o}/runs/{name}", "--device", "cpu",
+            # One flag per folder: a second folder after one --val would be read as training data.
+            "--val", f"{o}/val/depth", "--val", f"{o}/val/synthetic", "--out", f"{o}/runs/{name}", "--device", "cpu",
             "--seed", str(seed), "--json", *(("--set", WARP) if warp else ()))
     if steps is not None:
         argv += ("--max-steps", str(steps))

@@ -7,6 +7,8 @@ import pytest
 from endomix.config import load_config, to_dict
 from endomix.errors import InputError
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 @dataclass(frozen=True)
 class Inner:
@@ -60,3 +62,18 @@ def test_missing_and_malformed_files(tmp_path):
     ok.write_text('name = "a"')
     with pytest.raises(InputError, match=r"no \[x\] table"):
         load_config(Cfg, ok, section="x")
+
+
+def test_set_flags_are_typed_toml_values_and_reach_nested_keys():
+    from endomix.config import parse_settings
+    from matcher.train import load_train_config
+
+    got = parse_settings(["data.augment.p_warp=1.0", "tensorboard=true", "loss.scales=[1, 2]", "model.preset=tiny"])
+    assert got == {"data.augment.p_warp": 1.0, "tensorboard": True, "loss.scales": [1, 2], "model.preset": "tiny"}
+    cfg = load_train_config(REPO / "pipelines" / "experiment_b.toml", got)
+    assert cfg.data.augment.p_warp == 1.0 and cfg.loss.scales == (1, 2) and cfg.tensorboard is True
+    for bad in ("p_warp", "=1", "a..b=1", "x=[1,"):
+        with pytest.raises(InputError, match="--set"):
+            parse_settings([bad])
+    with pytest.raises(InputError, match="p_wrap"):  # a misspelt key is refused by the config, by name
+        load_train_config(REPO / "pipelines" / "experiment_b.toml", parse_settings(["data.augment.p_wrap=1"]))

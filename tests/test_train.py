@@ -40,6 +40,7 @@ from matcher.train import (
     train,
     train_step,
 )
+from matcher.train.history import HISTORY_NAME, append_history, read_history
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -248,6 +249,23 @@ def test_resume_continues_exactly(tmp_path, two_domains):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     init = build_model(dataclasses.replace(PRESETS["tiny"], img_size=64)).state_dict()
     assert any(not torch.equal(a[k], init[k]) for k in a)  # it did train
+    # The validation curve spans the resume: one line per epoch, the same as the straight run's.
+    ha, hb = read_history(tmp_path / "a" / HISTORY_NAME), read_history(tmp_path / "b" / HISTORY_NAME)
+    assert [(r["epoch"], r["global_step"]) for r in ha] == [(1, 2), (2, 4)]
+    assert hb == ha
+
+
+def test_history_drops_epochs_the_checkpoint_does_not_hold(tmp_path):
+    path = tmp_path / HISTORY_NAME
+    for epoch, step, v in ((1, 10, 5.0), (2, 20, 6.0), (3, 30, 7.0)):
+        append_history(path, "s", epoch, step, {"mean": {"pck@10": v}})
+    # Killed after the line of step 30 but before its checkpoint: the resumed epoch ends at step 30 again.
+    append_history(path, "s", 3, 30, {"mean": {"pck@10": 7.5, "pck@5": float("nan")}})
+    rows = read_history(path)
+    assert [r["global_step"] for r in rows] == [10, 20, 30]
+    assert rows[-1]["val"]["mean"] == {"pck@10": 7.5, "pck@5": None}  # NaN is not JSON: null
+    append_history(path, "s", 2, 20, None)  # a restart from an older checkpoint drops the later lines
+    assert [(r["global_step"], r["val"]) for r in read_history(path)] == [(10, {"mean": {"pck@10": 5.0}}), (20, {})]
 
 
 def test_two_stages_freeze_validate_and_checkpoint(tmp_path, two_domains):

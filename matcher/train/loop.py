@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
@@ -20,7 +19,6 @@ import torch.distributed as tdist
 from torch import nn
 
 from endomix.errors import InputError
-from endomix.paths import atomic_write
 from endomix.progress import progress
 from matcher.checkpoint import (
     init_from_checkpoint,
@@ -44,6 +42,7 @@ from matcher.train.config import (
 )
 from matcher.train.data import StageData, build_stage_data
 from matcher.train.distributed import DistContext, check_ranks_agree, init_distributed, shutdown_distributed
+from matcher.train.history import HISTORY_NAME, append_history
 from matcher.train.optim import build_optimizer, build_scheduler, set_backbone_frozen
 from matcher.train.samplers import torch_seed
 from matcher.train.step import MGDAState, NonFiniteError, StepContext, StepResult, train_step
@@ -150,7 +149,7 @@ class Trainer:
         self.validation: dict[str, dict[str, Any]] = {}
         self._check_out()
         if not options.resume and self.dist.main:
-            (self.out / "history.jsonl").unlink(missing_ok=True)  # a new run's curve starts empty
+            (self.out / HISTORY_NAME).unlink(missing_ok=True)  # a new run's curve starts empty
 
     # ---- set-up ----
     def _check_out(self) -> None:
@@ -368,25 +367,9 @@ class Trainer:
             self.stopped = True
 
     def _append_history(self, sc: _StageRun, metrics: dict[str, Any] | None) -> None:
-        """One JSON line per finished epoch in ``history.jsonl``: the validation curve of the whole run,
-        resumes included (the epoch table of ``run`` only covers the last invocation)."""
-        if not self.dist.main:
-            return
-        p = self.progress
-        line = {"stage": sc.stage.name, "epoch": p.epoch, "global_step": p.global_step,
-                "val": {dom: {k: float(v) for k, v in row.items()} for dom, row in (metrics or {}).items()}}
-        path = self.out / "history.jsonl"
-        kept = []
-        if path.exists():
-            # A resumed run replays nothing, but a crash between last.pt and this line may have left
-            # lines of epochs the checkpoint does not hold: keep only those before this epoch.
-            for raw in path.read_text().splitlines():
-                with contextlib.suppress(ValueError):
-                    old = json.loads(raw)
-                    if old.get("global_step", 0) < p.global_step:
-                        kept.append(raw)
-        kept.append(json.dumps(line, allow_nan=False, default=str))
-        atomic_write(path, "\n".join(kept) + "\n")
+        if self.dist.main:
+            p = self.progress
+            append_history(self.out / HISTORY_NAME, sc.stage.name, p.epoch, p.global_step, metrics)
 
     def _is_last_epoch(self, sc: _StageRun) -> bool:
         return (

@@ -328,22 +328,21 @@ def record_intrinsics(out: Path, man: dict[str, Any]) -> dict[str, Any]:
     """
     import json
 
+    from endomix.shards.clips import iter_clip_meta
     from endomix.shards.format import MANIFEST_NAME
-    from endomix.shards.reader import open_shard
 
     cams: dict[str, Any] = {}
     for s in man["shards"]:
-        with open_shard(out / s["file"]) as f:
-            for cid in f["clips"]:
-                g = f["clips"][cid]
-                intr = json.loads(g.attrs.get("quality", "{}")).get("intrinsics")
-                if intr is None:
-                    continue
-                cams[cid] = {"status": intr["status"], "suspect": bool(intr["suspect"]),
-                             "focal": float(g["K"][0][0, 0]) if "K" in g else None, "reasons": intr["reasons"],
-                             # older shards predate the shared camera: each clip had its own
-                             "camera_source": intr.get("camera_source", "per_clip"),
-                             "video": intr.get("video"), "calibration_clips": intr.get("calibration_clips")}
+        for meta in iter_clip_meta(out / s["file"]):
+            intr = meta.quality.get("intrinsics")
+            if intr is None:
+                continue
+            cams[meta.clip_id] = {"status": intr["status"], "suspect": bool(intr["suspect"]),
+                                  "focal": float(meta.K[0][0, 0]) if meta.K is not None else None,
+                                  "reasons": intr["reasons"],
+                                  # older shards predate the shared camera: each clip had its own
+                                  "camera_source": intr.get("camera_source", "per_clip"),
+                                  "video": intr.get("video"), "calibration_clips": intr.get("calibration_clips")}
     man = {**man, "intrinsics": cams, "suspect_clips": sorted(c for c, v in cams.items() if v["suspect"])}
     from endomix.paths import atomic_write
 
