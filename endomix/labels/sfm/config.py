@@ -6,7 +6,7 @@ typed sub-config per stage, each handed only to its own module:
 - ``matching`` (:class:`~endomix.features.config.MatchingConfig`, with ``sift``, ``lightglue`` and
   ``loftr``): the seed matcher, ``endomix.features``;
 - ``pairs`` (:class:`PairsConfig`): the SfM pair graph, ``pairs.py``;
-- ``mapping`` (:class:`MappingConfig`): verification and COLMAP's mapper, ``colmap.py``;
+- ``mapping`` (:class:`MappingConfig`): verification and COLMAP's mapper, ``colmap/mapping.py``;
 - ``refine`` / ``complete`` (:class:`RefineConfig`, :class:`CompleteConfig`): ``refine.py``, ``complete.py``;
 - ``labels`` (:class:`LabelConfig`, with ``occlusion``): ``labels.py``;
 - ``intrinsics`` (:class:`IntrinsicsConfig`, with ``shared_camera`` and ``focal_check``):
