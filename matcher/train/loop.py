@@ -1,6 +1,4 @@
-"""The run: checkpoint state, :class:`Trainer` (the stage and epoch loops, resume, logging) and
-:func:`train`.
-"""
+"""The run: checkpoint state, :class:`Trainer` (the stage and epoch loops, resume, logging), :func:`train`."""
 
 from __future__ import annotations
 
