@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mgda", action="store_true", help="plain mean of the domains (no per-domain backward)")
     ap.add_argument("--ops", type=int, default=20, help="top ops of torch.profiler to print (0: none)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--losses", type=Path, help="also write every step's loss and seconds (JSON), to compare "
+                    "two code trees' loss curves (benchmarks/speed/plot_step_losses.py)")
     a = ap.parse_args(argv)
 
     import dataclasses
@@ -54,12 +56,14 @@ def main(argv: list[str] | None = None) -> int:
     data.sampler.set_epoch(0, start_batch=0)
     it = iter(data.loader)
     parts: dict[str, list[float]] = {"data": [], "step": [], "solve_step": []}
+    per_step: list[dict] = []
     for i in range(a.steps + 2):
         t0 = time.perf_counter()
         batch = next(it)
         t1 = time.perf_counter()
         res = train_step(sc.ctx, batch, sc.mgda, i)
         t2 = time.perf_counter()
+        per_step.append({"step": i + 1, "loss": res.loss, "seconds": t2 - t1, "solve": res.mgda_solved})
         if i >= 2:
             parts["data"].append(t1 - t0)
             parts["solve_step" if res.mgda_solved else "step"].append(t2 - t1)
@@ -88,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {"threads": a.threads, "batch": stage.batch_size, "size": cfg.input_size, "preset": cfg.model.preset,
               "mgda": stage.mgda, "mean_s": {k: mean(v) for k, v in parts.items()},
               "counts": {k: len(v) for k, v in parts.items()}, "one_step_split_s": split}
+    if a.losses is not None:
+        a.losses.write_text(json.dumps({"config": str(a.config), "threads": a.threads, "steps": per_step}) + "\n")
     if a.ops:
         from torch.profiler import ProfilerActivity, profile
 
