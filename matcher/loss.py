@@ -109,8 +109,13 @@ def _at_pixel(mask: Tensor, xy: Tensor) -> Tensor:
     return mask[b, row, col]
 
 
+def clipped_count(n_valid: int, fraction: float) -> int:
+    """How many of a group's ``n_valid`` points residual clipping drops: ``floor(fraction * n_valid)``."""
+    return int(fraction * n_valid)
+
+
 def clip_lowest(per_point: Tensor, valid: Tensor, fraction: float, groups: Tensor | None) -> Tensor:
-    """Kept mask: within each group, drop the floor(fraction * n_valid) lowest valid losses."""
+    """Kept mask: within each group, drop the :func:`clipped_count` lowest valid losses."""
     kept = valid.clone()
     if fraction <= 0:
         return kept
@@ -123,7 +128,7 @@ def clip_lowest(per_point: Tensor, valid: Tensor, fraction: float, groups: Tenso
     flat_kept = kept.flatten()
     for g in torch.unique(gids[flat_valid]).tolist():
         idx = torch.nonzero(flat_valid & (gids == g)).flatten()
-        n_drop = int(fraction * idx.numel())
+        n_drop = clipped_count(idx.numel(), fraction)
         if n_drop:
             # topk of the negated losses = the n_drop smallest; exactly n_drop even with ties.
             low = torch.topk(-flat_loss[idx], n_drop).indices

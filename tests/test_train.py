@@ -22,7 +22,7 @@ from endomix.shards import ShardDataset
 from matcher.checkpoint import load_checkpoint
 from matcher.loss import LossConfig, rmsr_loss
 from matcher.metrics import PCKAccumulator, pck, point_errors, predict_targets
-from matcher.mgda import mgda_weights
+from matcher.mgda import mgda_weights, task_gradients
 from matcher.model import PRESETS, build_model
 from matcher.train import (
     DistContext,
@@ -39,7 +39,9 @@ from matcher.train import (
     lr_factor,
     train,
     train_step,
+    trainable_parameters,
 )
+from matcher.train.step import _task_grads_by_domain
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -224,6 +226,61 @@ def test_mgda_step_uses_the_weighted_task_gradients(two_domains):
     assert res3.weights == {0: 1.0} and not res3.mgda_solved
 
 
+def _one_pass_task_grads(model, batch, n_domains, loss_cfg):
+    """An MGDA solve's per-task gradients as the trainer took them before issue 21: one forward pass
+    of the whole batch, one backward pass per domain through it. Returns (tasks, gradients, losses)."""
+    d_s, d_t = model(batch["image_s"], batch["image_t"])
+    out = rmsr_loss(d_s, d_t, batch["pts_s"], batch["pts_t"], valid=batch["valid"], mask_t=batch["mask_t"],
+                    mask_s=batch["mask_s"], cfg=loss_cfg, groups=batch["domain"], n_groups=n_domains)
+    kept, dom = out.kept.float(), batch["domain"].long()
+    s = torch.zeros(n_domains).index_add(0, dom, (out.per_point * kept).sum(1))
+    n = torch.zeros(n_domains).index_add(0, dom, kept.sum(1))
+    tasks = [t for t in range(n_domains) if n[t] > 0]
+    grads = task_gradients([s[t] / n[t] for t in tasks], trainable_parameters(model))
+    return tasks, grads, (s / n.clamp(min=1.0))[tasks].detach()
+
+
+@pytest.mark.parametrize(
+    ("labels", "accumulate"),
+    [((0, 1, 2, 3), 1), ((0, 1, 0, 2), 1), ((2, 0, 2, 2), 2)],
+    ids=["four-domains", "three-domains", "a-domain-split-in-micro-batches"],
+)
+def test_mgda_solve_by_domain_equals_one_pass_with_a_backward_per_domain(two_domains, labels, accumulate):
+    # Relabelled samples: the domain index is only a grouping to the model and the loss.
+    batch = {**_batch(two_domains), "domain": torch.tensor(labels)}
+    n_domains = max(labels) + 1
+    loss_cfg = LossConfig(clip_fraction=0.2)
+    stage = StageConfig(name="s", epochs=1, batch_size=4, lr=1e-3, mgda=True, mgda_every=2, accumulate=accumulate)
+    model = build_model(dataclasses.replace(PRESETS["tiny"], img_size=64), seed=0)
+    ref = copy.deepcopy(model)
+    tasks, want, losses = _one_pass_task_grads(ref, batch, n_domains, loss_cfg)
+    assert tasks == sorted(set(labels))
+    w_want = mgda_weights(want, losses=losses, normalization=stage.mgda_normalization)
+    assert bool((w_want > 0.01).all())  # every task weighs in, so the weights test every gradient
+
+    # SGD with lr 1: the update is minus the gradient, so the new weights show the combined gradient
+    # (AdamW's first step would divide near-zero entries by their own noise).
+    opt = torch.optim.SGD(model.parameters(), lr=1.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    ctx = StepContext(model=model, ddp=None, optimizer=opt, scheduler=sched, stage=stage, loss_cfg=loss_cfg,
+                      n_domains=n_domains, dist=DistContext())
+    got, _, _ = _task_grads_by_domain(ctx, batch, batch["domain"].long(), tasks, trainable_parameters(model))
+    assert sorted(got) == tasks
+    for t, g in zip(tasks, want, strict=True):
+        assert float((got[t] - g).abs().max()) <= 1e-5 * float(g.abs().max()), t
+    model.zero_grad(set_to_none=True)
+    state = MGDAState.fresh(n_domains)
+    res = train_step(ctx, batch, state, step_in_stage=0)
+    assert res.mgda_solved
+    assert res.task_losses == pytest.approx(dict(zip(tasks, losses.tolist(), strict=True)), rel=1e-5)
+    assert [res.weights[t] for t in tasks] == pytest.approx(w_want.tolist(), rel=1e-5, abs=1e-6)
+    assert state.weights[tasks].tolist() == pytest.approx(w_want.tolist(), rel=1e-5, abs=1e-6)
+    pairs = zip(model.parameters(), ref.parameters(), strict=True)
+    step = torch.cat([(p.detach() - q.detach()).flatten() for p, q in pairs])
+    combined = sum(wi * g for wi, g in zip(w_want.tolist(), want, strict=True))
+    assert float((step + combined).abs().max()) <= 1e-5 * float(combined.abs().max())
+
+
 def test_resume_continues_exactly(tmp_path, two_domains):
     recipe = load_train_config(_recipe(tmp_path))
     straight = train(recipe, two_domains, tmp_path / "a", RunOptions(device="cpu"))
@@ -398,8 +455,8 @@ def test_non_finite_loss_or_weights_stop_with_one_line_and_keep_the_good_checkpo
     good = (tmp_path / "run" / "last.pt").read_bytes()
     real = step_mod._forward_loss
 
-    def nan_loss(net, batch, ctx):
-        out = real(net, batch, ctx)
+    def nan_loss(net, batch, ctx, kept=None):
+        out = real(net, batch, ctx, kept=kept)
         out.per_point = out.per_point * float("nan")
         return out
 
@@ -409,8 +466,8 @@ def test_non_finite_loss_or_weights_stop_with_one_line_and_keep_the_good_checkpo
         train(recipe, two_domains, tmp_path / "run", RunOptions(device="cpu", resume=True))
     assert (tmp_path / "run" / "last.pt").read_bytes() == good
     # A finite loss with a NaN gradient (d sqrt(x)/dx at 0 is inf, times 0): stopped at the gradient.
-    def nan_grad(net, batch, ctx):
-        out = real(net, batch, ctx)
+    def nan_grad(net, batch, ctx, kept=None):
+        out = real(net, batch, ctx, kept=kept)
         out.per_point = out.per_point + torch.sqrt(out.per_point * 0)
         return out
 

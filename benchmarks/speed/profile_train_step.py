@@ -6,7 +6,7 @@
 Runs ``--steps`` real steps of the recipe's first stage through the trainer's own objects (the
 first two are warm-up, not counted) and prints mean seconds per part, then torch.profiler's top ops
 of one step. The parts are timed by wall clock around each call (CPU: synchronous), so they add up
-to the step. MGDA solve steps (one backward per domain) are reported apart from ordinary steps.
+to the step. MGDA solve steps (a forward and backward pass per domain) are reported apart from ordinary steps.
 """
 
 from __future__ import annotations

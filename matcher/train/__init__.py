@@ -18,8 +18,10 @@ MGDA (see docs/training.md): every domain in a (global) batch is a task. Per-tas
 means of the kept per-point losses of each domain; per-task gradients are taken over every trainable
 parameter (encoder and decoder: EndoMatcher has no task-specific part, and the authors did the
 same); Sener-Koltun min-norm weights every ``mgda_every`` steps, reused in between. The step's
-gradient is then ``sum_d w_d g_d`` built from the per-task gradients already computed, so an MGDA
-step costs one forward and T backward passes and no extra one. Under DDP the per-task gradients
+gradient is then ``sum_d w_d g_d`` built from the per-task gradients already computed; each task's
+gradient comes from a forward and backward pass of its own domain's samples (exact: no sample
+affects another's loss, and clipping acts within a domain), so a solve step costs about one ordinary
+step. Under DDP the per-task gradients
 are all-reduced (each rank's sum over its points, divided by the global point count), which gives
 exactly the gradients of the global batch; ordinary steps go through DDP with the loss scaled so
 that DDP's averaging also yields the global ``sum_d w_d L_d``. A stage's ``accumulate = N`` feeds each

@@ -14,7 +14,7 @@ import torch.distributed as tdist
 from torch import Tensor, nn
 
 from endomix.errors import EndomixError
-from matcher.loss import LossConfig, clip_lowest, rmsr_loss, usable_points
+from matcher.loss import LossConfig, clip_lowest, clipped_count, rmsr_loss, usable_points
 from matcher.mgda import mgda_weights, task_gradients
 from matcher.train.config import StageConfig
 from matcher.train.distributed import DistContext, all_reduce_sum
@@ -182,9 +182,10 @@ def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in
     elif not use_mgda and len(tasks) == 1:
         weights = {tasks[0]: 1.0}
     ctx.optimizer.zero_grad(set_to_none=True)
-    if ctx.stage.accumulate > 1:
-        s_global, n_global, loss_d, w_solved = _accumulate(ctx, net, batch, domains, tasks, solve, weights,
-                                                           params, mgda)
+    if solve:
+        s_global, n_global, loss_d, w_solved = _solve_step(ctx, batch, domains, tasks, params, mgda)
+    elif ctx.stage.accumulate > 1:
+        s_global, n_global, loss_d = _accumulate(ctx, net, batch, domains, tasks, weights)
     else:
         out = _forward_loss(net, batch, ctx)
         s_local, n_local = _task_sums(out, domains, ctx.n_domains)
@@ -193,13 +194,8 @@ def train_step(ctx: StepContext, batch: dict[str, Any], mgda: MGDAState, step_in
         loss_d = s_global / n_global.clamp(min=1.0)
         # A NaN loss makes NaN gradients and then NaN weights: stop before anything is applied.
         _finite_or_raise(loss_d[tasks], "loss", tasks)
-        if solve:
-            by_task: dict[int, Tensor] = {}
-            _add_task_grads(by_task, s_local, n_local, n_global, tasks, params)
-            w_solved = _solve_and_set_grads(ctx, by_task, loss_d, tasks, params, mgda)
-        else:
-            # DDP averages gradients over ranks; scaling by the world size makes that the global sum.
-            (_weighted_loss(s_local, n_global, weights, ctx) * dist.world_size).backward()
+        # DDP averages gradients over ranks; scaling by the world size makes that the global sum.
+        (_weighted_loss(s_local, n_global, weights, ctx) * dist.world_size).backward()
     if solve:
         weights = dict(zip(tasks, w_solved.tolist(), strict=False))
     _finite_or_raise(_grad_sums(params), "gradient", None)
@@ -260,18 +256,15 @@ def _accumulate(
     batch: dict[str, Any],
     domains: Tensor,
     tasks: list[int],
-    solve: bool,
     weights: dict[int, float],
-    params: list[nn.Parameter],
-    mgda: MGDAState,
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Forward and backward of the batch in ``stage.accumulate`` micro-batches, with the gradient of
-    one pass over the whole batch in ``.grad``; returns (s_global, n_global, loss_d, solved weights).
+    one pass over the whole batch in ``.grad``; returns (s_global, n_global, loss_d). Ordinary steps
+    only (an MGDA solve goes by domain, :func:`_solve_step`).
 
     Exact because the step loss is linear in the per-point losses once the kept points and their
     global counts ``N_d`` are fixed: both are found before any backward pass (:func:`_batch_kept`), so
-    each micro-batch adds its own ``sum_d w_d s_d / N_d`` (or its per-task gradients, for an MGDA
-    solve, which then runs once on the summed per-task gradients).
+    each micro-batch adds its own ``sum_d w_d s_d / N_d``.
     """
     dist = ctx.dist
     parts = _micro_batches(batch, ctx.stage.accumulate)
@@ -279,7 +272,6 @@ def _accumulate(
     n_local = torch.zeros(ctx.n_domains, device=dist.device).index_add(0, domains, kept.float().sum(1))
     n_global = all_reduce_sum(n_local.clone(), dist)
     s_local = torch.zeros(ctx.n_domains, device=dist.device)
-    by_task: dict[int, Tensor] = {}
     lo = 0
     for i, part in enumerate(parts):
         hi = lo + part["image_s"].shape[0]
@@ -287,38 +279,97 @@ def _accumulate(
         sync = i == len(parts) - 1 or net is ctx.model
         with contextlib.nullcontext() if sync else net.no_sync():
             out = _forward_loss(net, part, ctx, kept=kept[lo:hi])
-            s, n = _task_sums(out, domains[lo:hi], ctx.n_domains)
+            s, _ = _task_sums(out, domains[lo:hi], ctx.n_domains)
             s_local += s.detach()
-            if solve:
-                _add_task_grads(by_task, s, n, n_global, tasks, params)
-            else:
-                (_weighted_loss(s, n_global, weights, ctx) * dist.world_size).backward()
+            (_weighted_loss(s, n_global, weights, ctx) * dist.world_size).backward()
         lo = hi
     s_global = all_reduce_sum(s_local.clone(), dist)
     loss_d = s_global / n_global.clamp(min=1.0)
     # Nothing is applied before the optimiser step, so checking the loss here still stops in time.
     _finite_or_raise(loss_d[tasks], "loss", tasks)
-    w = _solve_and_set_grads(ctx, by_task, loss_d, tasks, params, mgda) if solve else None
-    return s_global, n_global, loss_d, w
+    return s_global, n_global, loss_d
 
 
-def _add_task_grads(
-    by_task: dict[int, Tensor],
-    s_local: Tensor,
-    n_local: Tensor,
-    n_global: Tensor,
+def _select(batch: dict[str, Any], idx: Tensor) -> dict[str, Any]:
+    """The samples ``idx`` of the batch (other entries as they are, as in :func:`_micro_batches`)."""
+    return {k: (v.index_select(0, idx) if isinstance(v, Tensor) else v) for k, v in batch.items()}
+
+
+def _domain_parts(domains: Tensor, tasks: list[int], limit: int) -> list[tuple[int, Tensor]]:
+    """(task, sample indices) of this rank's samples of each task, in slices of at most ``limit``."""
+    parts = []
+    for t in tasks:
+        idx = torch.nonzero(domains == t).flatten()
+        parts += [(t, idx[i : i + limit]) for i in range(0, idx.numel(), limit)]
+    return parts
+
+
+def _task_grads_by_domain(
+    ctx: StepContext, batch: dict[str, Any], domains: Tensor, tasks: list[int], params: list[nn.Parameter]
+) -> tuple[dict[int, Tensor], Tensor, Tensor]:
+    """Each task's flat gradient of ``s_d / N_d`` on this rank (``s_d``: the sum of the kept per-point
+    losses of domain d here, ``N_d``: its global count of kept points), from a forward and a backward
+    pass of each domain's own samples; returns (gradients by task, s_local, n_global).
+
+    Exact, and as one pass over the whole batch with one backward pass per task would give it: a
+    sample's loss depends on that sample alone (GroupNorm, weight-standardised convolutions and
+    attention within a pair; no batch statistics), and residual clipping acts within each domain. So
+    task d's gradient is that of its own samples, and together the passes cost about one ordinary
+    step instead of one forward and T backward passes of the whole batch. The counts ``N_d`` follow
+    from the usable points before any pass (clipping drops ``floor(fraction * n)`` of a domain's
+    ``n``), so each gradient is taken as soon as its domain's pass is done, and one domain's graph is
+    held at a time. With ``stage.accumulate`` > 1 a domain's samples go in slices of at most the
+    micro-batch size; when that splits a domain, its kept points are fixed over the whole batch
+    first (:func:`_batch_kept`).
+    """
+    dist = ctx.dist
+    size = batch["image_s"].shape[0]
+    limit = -(-size // ctx.stage.accumulate)
+    parts = _domain_parts(domains, tasks, limit)
+    split = any(int((domains == t).sum()) > limit for t in tasks)
+    kept = _batch_kept(ctx, _micro_batches(batch, ctx.stage.accumulate), batch, domains) if split else None
+    if kept is None:
+        h, w = batch["image_s"].shape[-2:]
+        ok = usable_points(batch["pts_s"], batch["pts_t"], (h, w), batch["valid"], batch["mask_s"], batch["mask_t"])
+        n_ok = torch.zeros(ctx.n_domains, device=dist.device).index_add(0, domains, ok.float().sum(1))
+        counts = [int(n) - clipped_count(int(n), ctx.loss_cfg.clip_fraction) for n in n_ok.tolist()]
+        n_local = torch.tensor(counts, dtype=torch.float32, device=dist.device)
+    else:
+        n_local = torch.zeros(ctx.n_domains, device=dist.device).index_add(0, domains, kept.float().sum(1))
+    n_global = all_reduce_sum(n_local.clone(), dist)
+    s_local = torch.zeros(ctx.n_domains, device=dist.device)
+    by_task: dict[int, Tensor] = {}
+    for t, idx in parts:
+        part_kept = None if kept is None else kept.index_select(0, idx)
+        if float(n_local[t] if part_kept is None else part_kept.sum()) == 0:
+            continue  # no kept point of the task here: its gradient is zero
+        out = _forward_loss(ctx.model, _select(batch, idx), ctx, kept=part_kept)
+        if part_kept is None and int(out.kept.sum()) != int(n_local[t]):
+            raise RuntimeError(f"domain {t}: the loss kept {int(out.kept.sum())} points, {int(n_local[t])} counted")
+        s = (out.per_point * out.kept.float()).sum()
+        s_local[t] += s.detach()
+        g = task_gradients([s / n_global[t].clamp(min=1.0)], params, retain_graph=False)[0]
+        by_task[t] = by_task[t].add_(g) if t in by_task else g
+    return by_task, s_local, n_global
+
+
+def _solve_step(
+    ctx: StepContext,
+    batch: dict[str, Any],
+    domains: Tensor,
     tasks: list[int],
     params: list[nn.Parameter],
-) -> None:
-    """Add to ``by_task`` the flat gradient of ``s_d / N_d`` for each task with kept points here (this
-    rank's batch or micro-batch). ``N_d`` is the global count of kept points, so the sum over ranks
-    (and micro-batches) is the gradient of the global task mean. One task at a time, so at most one
-    gradient beyond the sums is held."""
-    local_tasks = [t for t in tasks if float(n_local[t]) > 0]
-    for i, t in enumerate(local_tasks):
-        loss = s_local[t] / n_global[t].clamp(min=1.0)
-        g = task_gradients([loss], params, retain_graph=i < len(local_tasks) - 1)[0]
-        by_task[t] = by_task[t].add_(g) if t in by_task else g
+    mgda: MGDAState,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """An MGDA solve: per-task gradients (:func:`_task_grads_by_domain`), the weights, and the
+    combined gradient in ``.grad``; returns (s_global, n_global, loss_d, weights)."""
+    by_task, s_local, n_global = _task_grads_by_domain(ctx, batch, domains, tasks, params)
+    s_global = all_reduce_sum(s_local.clone(), ctx.dist)
+    loss_d = s_global / n_global.clamp(min=1.0)
+    # Nothing is applied before the optimiser step, so checking the loss here still stops in time.
+    _finite_or_raise(loss_d[tasks], "loss", tasks)
+    w = _solve_and_set_grads(ctx, by_task, loss_d, tasks, params, mgda)
+    return s_global, n_global, loss_d, w
 
 
 def _solve_and_set_grads(
