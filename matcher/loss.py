@@ -175,7 +175,10 @@ def rmsr_loss(
 ) -> LossOutput:
     """Robust multi-scale response loss for a batch of pairs.
 
-    desc_s, desc_t: {n: (B, C, H/n, W/n)} L2-normalised maps (the model's outputs).
+    desc_s, desc_t: {n: (B, C, H/n, W/n)} L2-normalised maps (the model's outputs). A source entry
+      may instead be (B, K, C): the descriptors already sampled at ``pts_s`` as
+      :func:`sample_descriptors` samples a map (the model's ``pts_s`` path, for n = 1; only the values
+      at usable points matter, those elsewhere must be finite).
     pts_s, pts_t: (B, K, 2) (x, y) float pixels of the full-resolution input, integer centres.
     valid: (B, K) bool, False for padding (pairs with fewer than K labels); None = all labelled.
     mask_t, mask_s: (B, H, W) bool fields of view, or None. Target cells outside ``mask_t`` are left
@@ -216,7 +219,12 @@ def rmsr_loss(
             hn, wn = ft.shape[-2:]
             if (hn * n, wn * n) != (h, w):
                 raise ValueError(f"scale {n} map is {hn}x{wn}, expected {h // n}x{w // n}")
-            fs = sample_descriptors(desc_s[n].float(), safe_s, n)  # (B, K, C)
+            if desc_s[n].dim() == 3:  # sampled at pts_s by the model: equal to sampling its map at safe_s
+                if desc_s[n].shape[:2] != (b, k):
+                    raise ValueError(f"scale {n} source descriptors are {tuple(desc_s[n].shape)}, expected (B, K, C)")
+                fs = desc_s[n].float()
+            else:
+                fs = sample_descriptors(desc_s[n].float(), safe_s, n)  # (B, K, C)
             logits = cfg.sigma * torch.bmm(fs, ft.flatten(2))  # (B, K, Hn*Wn): the POI convolution
             col, row = cell_index(safe_t, n, hn, wn)
             true_logit = logits.gather(2, (row * wn + col)[..., None])[..., 0]

@@ -466,6 +466,70 @@ def _upsample(x: Tensor, size: tuple[int, int], align_corners: bool = False) -> 
     return F.interpolate(x, size=size, mode="bilinear", align_corners=align_corners)
 
 
+def _upsampling_matrix(n_in: int, n_out: int, align_corners: bool, device: torch.device) -> Tensor:
+    """(n_out, n_in): the weights with which :func:`_upsample` blends input rows into each output row
+    (bilinear is separable), taken from ``F.interpolate`` itself on the identity."""
+    eye = torch.eye(n_in, device=device)[None, None]
+    return F.interpolate(eye, size=(n_out, n_in), mode="bilinear", align_corners=align_corners)[0, 0]
+
+
+def _windows(x: Tensor, row0: Tensor, col0: Tensor, size: int) -> Tensor:
+    """(B, C, H, W) -> (B, K, C, size, size): the windows with top-left pixels ``(row0, col0)`` (B, K),
+    which lie inside ``x``. Differentiable (overlapping windows add up their gradients)."""
+    b = torch.arange(x.shape[0], device=x.device)[:, None, None, None]
+    offsets = torch.arange(size, device=x.device)
+    rows = (row0[..., None] + offsets)[..., :, None]
+    cols = (col0[..., None] + offsets)[..., None, :]
+    return x.permute(0, 2, 3, 1)[b, rows, cols].permute(0, 1, 4, 2, 3)
+
+
+@dataclass
+class _HeadWindows:
+    """Where the full-resolution head is needed for bilinear samples at points (B, K):
+    ``row0``/``col0``: top-left of the 4 x 4 window of the 1/2 map; ``rows``/``cols`` (B, K, 4, 4): the
+    upsampling weights from that window to the 4 full-resolution rows/columns around the point
+    (zero outside the image: the head's padding); ``weights`` (B, K, 4): the sample's bilinear weights
+    of its pixels nw, ne, sw, se (the centre 2 x 2 of the 4 x 4)."""
+
+    row0: Tensor
+    col0: Tensor
+    rows: Tensor
+    cols: Tensor
+    weights: Tensor
+
+
+def _axis_windows(i0: Tensor, n: int, n_half: int, align_corners: bool) -> tuple[Tensor, Tensor]:
+    """Along one axis: the start of the 4-wide window of the 1/2 map and the (..., 4, 4) upsampling
+    weights from it to full-resolution indices ``i0 - 1 .. i0 + 2`` (rows outside [0, n) are zero)."""
+    m = _upsampling_matrix(n_half, n, align_corners, i0.device)  # (n, n_half)
+    first = (m > 0).float().argmax(1)  # first 1/2-map index each output index reads
+    # Four consecutive output indices read at most four consecutive inputs (the scale is 2).
+    start = first[(i0 - 1).clamp(min=0)].clamp(max=n_half - 4)
+    padded = F.pad(m, (0, 0, 1, 2))  # output indices -1, n and n + 1: zero rows
+    offsets = torch.arange(4, device=i0.device)
+    out_idx = (i0[..., None] + offsets)[..., :, None]  # i0 - 1 + offsets, shifted by the one pad row
+    in_idx = (start[..., None] + offsets)[..., None, :]
+    return start, padded[out_idx, in_idx]
+
+
+@torch.no_grad()
+def _head_windows(pts: Tensor, hw: tuple[int, int], half_hw: tuple[int, int], align_corners: bool) -> _HeadWindows:
+    """The windows and weights of :meth:`Decoder._full_at` for samples at ``pts`` (B, K, 2), with
+    ``grid_sample``'s arithmetic (as :func:`sample_descriptors` calls it at n = 1): the coordinate
+    clamped to the map (border padding), the pixels at its floor and floor + 1."""
+    h, w = hw
+    g = _sample_grid(pts, 1, h, w, torch.float32)
+    ix = (((g[..., 0] + 1) * w - 1) / 2).clamp(0, w - 1)
+    iy = (((g[..., 1] + 1) * h - 1) / 2).clamp(0, h - 1)
+    x0, y0 = torch.floor(ix), torch.floor(iy)
+    x1, y1 = x0 + 1, y0 + 1
+    wx0, wx1, wy0, wy1 = x1 - ix, ix - x0, y1 - iy, iy - y0
+    weights = torch.stack([wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1], -1)
+    row0, rows = _axis_windows(y0.long(), h, half_hw[0], align_corners)
+    col0, cols = _axis_windows(x0.long(), w, half_hw[1], align_corners)
+    return _HeadWindows(row0, col0, rows[:, :, None], cols[:, :, None], weights)
+
+
 class FusionBlock(nn.Module):
     """RefineNet-style fusion: (x + RCU(skip)) -> RCU -> bilinear upsampling -> 1x1 conv.
 
@@ -534,9 +598,14 @@ class Decoder(nn.Module):
         image_hw: tuple[int, int],
         scales: tuple[int, ...] = SCALES,
         finish: Callable[[Tensor], Tensor] | None = None,
-    ) -> dict[int, Tensor]:
+        points: Tensor | None = None,
+    ) -> dict[int, Tensor | tuple[Tensor, Tensor]]:
         """The maps of ``scales``, each passed through ``finish`` (EndoMatcher's L2 normalisation),
-        which runs inside the map's checkpoint segment so that its float32 copy is not kept."""
+        which runs inside the map's checkpoint segment so that its float32 copy is not kept.
+
+        ``points`` (B, K, 2), for a batch of 2B images (B sources, then B targets): the full-resolution
+        entry is then ``(the sources' descriptors sampled at the points (B, K, C), the targets' map)``,
+        the sources' map computed only where the samples read it (:meth:`_full_at`)."""
         finish = finish or _identity
         h, w = image_hw
         l4 = self.rn4(res4)
@@ -549,7 +618,11 @@ class Decoder(nn.Module):
         p2 = _segment(self, self.fuse4, p4, l4, (h // 2, w // 2))
         fused = {8: p8, 4: p4, 2: p2}
         out = {n: _segment(self, self._coarse, n, fused[n], finish) for n in (8, 4, 2) if n in scales}
-        if 1 in scales:
+        if 1 in scales and points is not None:
+            b = p2.shape[0] // 2
+            out[1] = (_segment(self, self._full_at, p2[:b], points, (h, w), finish),
+                      _segment(self, self._full, p2[b:], (h, w), finish))
+        elif 1 in scales:
             # The full-resolution head: its activations dominate training memory.
             out[1] = _segment(self, self._full, p2, (h, w), finish)
         return out
@@ -561,6 +634,43 @@ class Decoder(nn.Module):
         if hasattr(self, "head"):
             return finish(self.head(p2, None, hw))
         return finish(self.head_post(_upsample(self.head_pre(p2), hw, self.align_corners)))
+
+    def _full_at(self, p2: Tensor, pts: Tensor, hw: tuple[int, int], finish: Callable[[Tensor], Tensor]) -> Tensor:
+        """``sample_descriptors(self._full(p2, hw, finish), pts, 1)``, (B, K, C), computed on the windows
+        that the samples read instead of the whole full-resolution map.
+
+        A bilinear sample reads 2 x 2 pixels of the map; each is the head's last layers over a 3 x 3
+        window of the upsampled 1/2 map (4 x 4 around the point, zero outside the image as the dense
+        conv pads), whose pixels blend a 4 x 4 window of the 1/2 map by the upsampling's own weights
+        (:func:`_head_windows`). The conv head's 3x3 conv at 1/2 resolution also runs on 6 x 6 windows
+        of ``p2`` when those are fewer pixels than a quarter of the map, else on the whole map; the
+        fusion head's residual unit always runs on the whole 1/2 map. Equal to the dense path to float
+        rounding (tested), gradients included.
+        """
+        bsz, k = pts.shape[:2]
+        win = _head_windows(pts, hw, p2.shape[-2:], self.align_corners)
+        if hasattr(self, "head"):
+            p = _windows(self.head.rcu(p2), win.row0, win.col0, 4)
+        elif 4 * 16 * k <= p2.shape[-2] * p2.shape[-1]:
+            # head_pre pads p2 with zeros by one pixel: the padded map's 6 x 6 windows, convolved unpadded.
+            x = _windows(F.pad(p2, (1, 1, 1, 1)), win.row0, win.col0, 6).flatten(0, 1)
+            p = F.conv2d(x, self.head_pre.weight, self.head_pre.bias).unflatten(0, (bsz, k))
+        else:
+            p = _windows(self.head_pre(p2), win.row0, win.col0, 4)
+        # In float32 as F.interpolate blends (under autocast the next conv rounds it, as it does the map).
+        with torch.autocast(device_type=p.device.type, enabled=False):
+            up = (win.rows @ p.float() @ win.cols.transpose(-1, -2)).flatten(0, 1)  # (BK, F', 4, 4)
+        if hasattr(self, "head"):
+            d = self.head.out_conv(up[..., 1:3, 1:3])
+        else:
+            conv, act, last = self.head_post
+            d = last(act(F.conv2d(up, conv.weight, conv.bias)))  # the 3x3 conv, unpadded: 2 x 2 pixels
+        d = finish(d).unflatten(0, (bsz, k)).flatten(-2)  # (B, K, C, 4): pixels nw, ne, sw, se
+        # grid_sample's blend, in its order: nw, ne, sw, se.
+        f = d[..., 0] * win.weights[..., 0:1]
+        for i in (1, 2, 3):
+            f = f + d[..., i] * win.weights[..., i : i + 1]
+        return F.normalize(f, dim=-1)
 
     def unused_parameters(self) -> list[nn.Parameter]:
         """Skip units of blocks fed by one input (built only with ``fusion_skip_units = "all"``)."""
@@ -626,12 +736,19 @@ class EndoMatcher(nn.Module):
         img_t: Tensor,
         amp_dtype: torch.dtype | None = None,
         scales: tuple[int, ...] = SCALES,
+        pts_s: Tensor | None = None,
     ) -> tuple[dict[int, Tensor], dict[int, Tensor]]:
         """Dense descriptors for a batch of pairs.
 
         ``amp_dtype`` (e.g. ``torch.bfloat16``) runs the network under ``torch.autocast``; a caller's
         own autocast context works too. Outputs are float32 either way. ``scales`` picks the maps
         returned (leaving out 1 skips the full-resolution head, the costliest part).
+
+        ``pts_s`` (B, K, 2) full-resolution source pixels (training: the loss reads the source's
+        full-resolution map only there): the source's scale-1 entry is then the (B, K, C)
+        descriptors ``sample_descriptors(desc_s[1], pts_s, 1)``, computed only where that sample
+        reads the map (about 16 pixels a point instead of H x W); ``rmsr_loss`` takes it as it is.
+        NaN points are sampled at pixel (0, 0).
         """
         self.check_input(img_s, img_t)
         bad = set(scales) - set(SCALES)
@@ -647,9 +764,20 @@ class EndoMatcher(nn.Module):
         with ctx:
             x = (torch.cat([img_s, img_t], dim=0).float() - self.mean) / self.std
             res4, res8, hooked, grid = self.encoder(x)
-            maps = self.decoder(res4, res8, hooked, grid, (h, w), scales=scales, finish=_unit_descriptors)
-        out = {n: maps[n] for n in sorted(scales)}
-        return {n: d[:b] for n, d in out.items()}, {n: d[b:] for n, d in out.items()}
+            points = None
+            if pts_s is not None:
+                if pts_s.dim() != 3 or pts_s.shape[0] != b or pts_s.shape[-1] != 2:
+                    raise ValueError(f"pts_s must be (B, K, 2) with B={b}, got {tuple(pts_s.shape)}")
+                points = torch.nan_to_num(pts_s.float(), nan=0.0)
+            maps = self.decoder(res4, res8, hooked, grid, (h, w), scales=scales, finish=_unit_descriptors,
+                                points=points)
+        desc_s, desc_t = {}, {}
+        for n in sorted(scales):
+            if n == 1 and points is not None:
+                desc_s[n], desc_t[n] = maps[n]
+            else:
+                desc_s[n], desc_t[n] = maps[n][:b], maps[n][b:]
+        return desc_s, desc_t
 
     @property
     def checkpointing(self) -> bool:
@@ -804,6 +932,12 @@ def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
 
 
+def _sample_grid(xy: Tensor, n: int, h: int, w: int, dtype: torch.dtype) -> Tensor:
+    """(B, K, 2) full-resolution pixels of an h x w input -> ``grid_sample`` coordinates on its 1/n map."""
+    size = torch.tensor([w, h], dtype=dtype, device=xy.device)
+    return 2.0 * (xy.to(dtype) + 0.5) / size - 1.0
+
+
 def sample_descriptors(desc_map: Tensor, xy: Tensor, n: int, normalize: bool = True) -> Tensor:
     """Bilinearly sample a 1/n descriptor map at full-resolution pixel coordinates.
 
@@ -818,8 +952,7 @@ def sample_descriptors(desc_map: Tensor, xy: Tensor, n: int, normalize: bool = T
     if desc_map.dtype not in (torch.float32, torch.float64):
         desc_map = desc_map.float()  # coordinates are never half precision: bf16 is ~1 px off at x = 300
     hn, wn = desc_map.shape[-2:]
-    size = torch.tensor([wn * n, hn * n], dtype=desc_map.dtype, device=desc_map.device)
-    grid = (2.0 * (xy.to(desc_map.dtype) + 0.5) / size - 1.0).unsqueeze(1)  # (B, 1, K, 2)
+    grid = _sample_grid(xy, n, hn * n, wn * n, desc_map.dtype).unsqueeze(1)  # (B, 1, K, 2)
     out = F.grid_sample(desc_map, grid, mode="bilinear", padding_mode="border", align_corners=False)
     out = out[:, :, 0].transpose(1, 2)  # (B, K, C)
     return F.normalize(out, dim=-1) if normalize else out

@@ -71,9 +71,10 @@ def _assert_same_grads(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor], r
     assert any(float(g.abs().max()) > 0 for g in a.values())
 
 
-def _loss_grads(batch, checkpointing: bool, bf16: bool = False, dropout: float = 0.0):
+def _loss_grads(batch, checkpointing: bool, bf16: bool = False, dropout: float = 0.0, sampled: bool = False):
     """Every parameter's gradient of the RMSR loss of ``batch`` (seeded model), and how often the
-    first ViT block and the full-resolution head ran their forward."""
+    first ViT block and the full-resolution head ran their forward (``sampled``: the training path,
+    the source's full-resolution head only where the loss samples it; the target's head counted)."""
     model = build_model(TINY64, seed=0)
     model.set_checkpointing(checkpointing)
     if dropout:  # randomness inside the checkpointed segments: the recomputation must draw the same
@@ -85,17 +86,18 @@ def _loss_grads(batch, checkpointing: bool, bf16: bool = False, dropout: float =
     model.decoder.head_post.register_forward_pre_hook(lambda *_: calls.__setitem__("head", calls["head"] + 1))
     model.train()
     torch.manual_seed(3)
-    d_s, d_t = model(batch["image_s"], batch["image_t"], amp_dtype=torch.bfloat16 if bf16 else None)
+    d_s, d_t = model(batch["image_s"], batch["image_t"], amp_dtype=torch.bfloat16 if bf16 else None,
+                     pts_s=batch["pts_s"] if sampled else None)
     out = rmsr_loss(d_s, d_t, batch["pts_s"], batch["pts_t"], valid=batch["valid"], mask_t=batch["mask_t"],
                     mask_s=batch["mask_s"])
     out.loss.backward()
     return _grads(model), calls, float(out.loss.detach())
 
 
-@pytest.mark.parametrize("case", ["fp32", "bf16", "dropout"])
+@pytest.mark.parametrize("case", ["fp32", "bf16", "dropout", "sampled-source"])
 def test_checkpointing_gives_the_same_gradients(batch4, case):
     batch = {k: v[:2] for k, v in batch4.items()}
-    kw = {"bf16": case == "bf16", "dropout": 0.3 if case == "dropout" else 0.0}
+    kw = {"bf16": case == "bf16", "dropout": 0.3 if case == "dropout" else 0.0, "sampled": case == "sampled-source"}
     plain, calls_plain, loss_plain = _loss_grads(batch, False, **kw)
     ckpt, calls_ckpt, loss_ckpt = _loss_grads(batch, True, **kw)
     assert loss_ckpt == loss_plain

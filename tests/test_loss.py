@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from endomix.errors import InputError
 from matcher.loss import LossConfig, cell_index, mask_at_scale, rmsr_loss
-from matcher.model import build_model
+from matcher.model import build_model, sample_descriptors
 
 H = W = 32
 SCALES = (1, 2, 4, 8)
@@ -213,6 +213,33 @@ def test_padding_invariance_and_nan_padding():
     assert (out.per_point[:, k:] == 0).all()
     out.loss.backward()
     assert all(torch.isfinite(ds[n].grad).all() and ds[n].grad.abs().sum() > 0 for n in SCALES)
+
+
+def test_source_descriptors_sampled_beforehand_give_the_same_loss_and_gradients():
+    # The model's training path hands the loss the source's scale-1 descriptors already sampled at
+    # pts_s; padding points (NaN) may hold any finite value there.
+    b, k = 2, 6
+    ps, pt = _points(b, k, 20)
+    ps[0, 5] = float("nan")
+    valid = torch.ones(b, k, dtype=torch.bool)
+    valid[0, 5] = False
+    mask = _circle_mask(b)
+    runs = []
+    for presampled in (False, True):
+        ds = {n: v.requires_grad_() for n, v in _maps(b, 8, 21).items()}
+        dt = _maps(b, 8, 22)
+        src = dict(ds)
+        if presampled:
+            src[1] = sample_descriptors(ds[1], torch.nan_to_num(ps, nan=0.0), 1)
+        out = rmsr_loss(src, dt, ps, pt, valid, mask_t=mask)
+        out.loss.backward()
+        runs.append((out, ds[1].grad))
+    (dense, g_dense), (pre, g_pre) = runs
+    assert pre.loss.item() == dense.loss.item() and torch.equal(pre.kept, dense.kept)
+    torch.testing.assert_close(g_pre, g_dense, rtol=0, atol=0)
+    assert float(g_dense.abs().sum()) > 0
+    with pytest.raises(ValueError, match=r"expected \(B, K, C\)"):
+        rmsr_loss({**_maps(b, 8, 21), 1: torch.zeros(b, k + 1, 8)}, dt, ps, pt, valid)
 
 
 def test_perfect_descriptor_gives_near_zero_loss():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import torch
 from PIL import Image
 
 from endomix.errors import InputError
+from matcher.loss import rmsr_loss
 from matcher.model import (
     PRESETS,
     EndoMatcher,
@@ -249,6 +251,77 @@ def test_sample_descriptors_pixel_convention():
     spike[..., 301] = 1.0
     got = sample_descriptors(spike.bfloat16(), torch.tensor([[[301.0, 0.0]]]), 1, normalize=False)
     assert got.dtype == torch.float32 and got.item() == 1.0
+
+
+def _border_points(b: int, k: int, seed: int) -> torch.Tensor:
+    """(b, k, 2) points from a grid of x, y values at and beyond the image border, on and between
+    pixel centres (the loss only uses those inside [-0.5, SIZE - 0.5); the others test the clamping)."""
+    v = torch.tensor([-0.5, -0.2, 0.0, 0.3, 1.0, 1.5, 17.25, 31.0, 31.5, 62.0, 62.7, 63.0, 63.4, -4.0, 70.0])
+    grid = torch.stack(torch.meshgrid(v, v, indexing="xy"), -1).reshape(-1, 2)
+    g = torch.Generator().manual_seed(seed)
+    return torch.stack([grid[torch.randperm(len(grid), generator=g)[:k]] for _ in range(b)])
+
+
+@pytest.mark.parametrize(
+    ("head", "k"),
+    [("conv", 12), ("conv", 225), ("fusion", 40)],
+    ids=["conv-head-on-windows", "conv-head-pre-on-the-map", "fusion-head-align-corners"],
+)
+def test_source_head_at_points_equals_sampling_the_dense_map(head, k):
+    kw = {"full_head": "fusion", "align_corners": True} if head == "fusion" else {}
+    model = build_model(dataclasses.replace(PRESETS["tiny"], img_size=SIZE, **kw), seed=0).train()
+    calls = []
+    if head == "conv":
+        model.decoder.head_pre.register_forward_pre_hook(lambda *_: calls.append(1))
+    img_s, img_t = _pair(3)
+    pts = _border_points(2, k, 4)
+    pts[1, 0] = float("nan")  # padding: sampled at (0, 0), finite
+    with torch.no_grad():
+        d_s, d_t = model(img_s, img_t)
+        calls.clear()
+        s_s, s_t = model(img_s, img_t, pts_s=pts)
+    want = sample_descriptors(d_s[1], torch.nan_to_num(pts, nan=0.0), 1)
+    assert s_s[1].shape == (2, k, 64) and torch.isfinite(s_s[1]).all()
+    assert float((s_s[1] - want).abs().max()) <= 1e-5
+    assert torch.allclose(s_t[1], d_t[1], atol=1e-6)
+    assert all(torch.equal(s_s[n], d_s[n]) and torch.equal(s_t[n], d_t[n]) for n in (2, 4, 8))
+    if head == "conv":  # the 1/2-res conv ran on the whole source map only for the many points
+        assert len(calls) == (1 if k == 12 else 2)
+    if k == 12:  # under bf16 autocast both paths round alike (bf16 itself is ~1e-2 off float32)
+        with torch.no_grad():
+            b_s, _ = model(img_s, img_t, amp_dtype=torch.bfloat16)
+            bs_s, _ = model(img_s, img_t, amp_dtype=torch.bfloat16, pts_s=pts)
+        assert float((bs_s[1] - sample_descriptors(b_s[1], torch.nan_to_num(pts, nan=0.0), 1)).abs().max()) <= 1e-3
+
+
+@pytest.mark.parametrize("head", ["conv", "fusion"])
+def test_source_head_at_points_gives_the_dense_loss_and_gradients(head):
+    kw = {"full_head": "fusion", "align_corners": True} if head == "fusion" else {}
+    cfg = dataclasses.replace(PRESETS["tiny"], img_size=SIZE, **kw)
+    img_s, img_t = _pair(5)
+    pts_s = _border_points(2, 16, 6)
+    g = torch.Generator().manual_seed(7)
+    pts_t = torch.rand(2, 16, 2, generator=g) * (SIZE - 1)
+    valid = torch.ones(2, 16, dtype=torch.bool)
+    valid[1, -3:] = False
+    mask = torch.ones(2, SIZE, SIZE, dtype=torch.bool)
+    mask[:, :, :6] = False
+    runs = []
+    for sampled in (False, True):
+        model = build_model(cfg, seed=0).train()
+        d_s, d_t = model(img_s, img_t, pts_s=pts_s if sampled else None)
+        out = rmsr_loss(d_s, d_t, pts_s, pts_t, valid, mask_t=mask, mask_s=mask)
+        out.loss.backward()
+        runs.append((out, {n: p.grad for n, p in model.named_parameters() if p.grad is not None}))
+    (dense, g_dense), (sampled, g_sampled) = runs
+    assert 10 <= int(dense.kept.sum()) < 32  # border points and the masked band dropped some
+    assert torch.equal(sampled.kept, dense.kept)
+    assert sampled.loss.item() == pytest.approx(dense.loss.item(), rel=1e-5)
+    assert g_sampled.keys() == g_dense.keys() and len(g_dense) > 100
+    for n, gd in g_dense.items():
+        assert float((g_sampled[n] - gd).abs().max()) <= 1e-5 * float(gd.abs().max()) + 1e-12, n
+    head_weight = "decoder.head_pre.weight" if head == "conv" else "decoder.head.out_conv.weight"
+    assert float(g_dense[head_weight].abs().max()) > 0
 
 
 def test_real_bladder_pair_runs(tiny):

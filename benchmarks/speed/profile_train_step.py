@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     sc.ctx.optimizer.zero_grad(set_to_none=True)
     t0 = time.perf_counter()
     amp = None
-    desc_s, desc_t = sc.ctx.model(batch["image_s"], batch["image_t"], amp_dtype=amp)
+    desc_s, desc_t = sc.ctx.model(batch["image_s"], batch["image_t"], amp_dtype=amp, pts_s=batch["pts_s"])
     t1 = time.perf_counter()
     from matcher.loss import rmsr_loss
 

@@ -95,7 +95,8 @@ def _to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
 
 def _forward_loss(net: nn.Module, batch: dict[str, Any], ctx: StepContext, kept: Tensor | None = None):
     amp = torch.bfloat16 if ctx.bf16 else None
-    desc_s, desc_t = net(batch["image_s"], batch["image_t"], amp_dtype=amp)
+    # The source's full-resolution map is read only at pts_s: the model samples it there directly.
+    desc_s, desc_t = net(batch["image_s"], batch["image_t"], amp_dtype=amp, pts_s=batch["pts_s"])
     return rmsr_loss(
         desc_s,
         desc_t,
