@@ -26,6 +26,7 @@ from timm.layers.hybrid_embed import HybridEmbed
 from timm.models.resnetv2 import ResNetV2
 from timm.models.vision_transformer import VisionTransformer
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 from torch.utils.checkpoint import checkpoint
 
 from endomix.errors import InputError
@@ -454,10 +455,40 @@ def _identity(x: Tensor) -> Tensor:
     return x
 
 
+class _L2Normalize(torch.autograd.Function):
+    """``F.normalize(x, dim=dim, eps=eps)``, ``y = x / max(||x||, eps)``, with a shorter backward:
+    ``(g - y <g, y>) / max(||x||, eps)``, and ``g / eps`` where ``||x|| < eps`` (where F.normalize's
+    clamp stops the gradient through the norm). Autograd's backward of F.normalize goes through the
+    division, the expanded denominator and the norm: about twice the full-size passes and
+    temporaries, and it keeps ``x`` as well as ``y``; this keeps only ``y`` (which the next op holds
+    anyway) and the per-pixel denominators."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, dim: int, eps: float) -> Tensor:
+        norm = torch.linalg.vector_norm(x, 2, dim=dim, keepdim=True)
+        denom = norm.clamp_min(eps)
+        y = x / denom
+        ctx.dim = dim
+        ctx.save_for_backward(y, denom, norm < eps)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: Tensor) -> tuple[Tensor, None, None]:
+        y, denom, small = ctx.saved_tensors
+        dot = (g * y).sum(ctx.dim, keepdim=True).masked_fill_(small, 0.0)
+        return torch.addcmul(g, y, dot, value=-1.0).div_(denom), None, None
+
+
+def l2_normalize(x: Tensor, dim: int = 1, eps: float = 1e-12) -> Tensor:
+    """``F.normalize(x, dim=dim, eps=eps)`` (the same values) with a cheaper backward (:class:`_L2Normalize`)."""
+    return _L2Normalize.apply(x, dim, eps)
+
+
 def _unit_descriptors(x: Tensor) -> Tensor:
     """A descriptor map in float32, L2-normalised over its channels (outside any autocast)."""
     with torch.autocast(device_type=x.device.type, enabled=False):
-        return F.normalize(x.float(), dim=1)
+        return l2_normalize(x.float(), dim=1)
 
 
 def _upsample(x: Tensor, size: tuple[int, int], align_corners: bool = False) -> Tensor:

@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 import timm
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
+import matcher.model
 from endomix.errors import InputError
 from matcher.loss import rmsr_loss
 from matcher.model import (
@@ -24,6 +26,7 @@ from matcher.model import (
     config_from_dict,
     count_parameters,
     images_to_tensor,
+    l2_normalize,
     sample_descriptors,
 )
 
@@ -322,6 +325,48 @@ def test_source_head_at_points_gives_the_dense_loss_and_gradients(head):
         assert float((g_sampled[n] - gd).abs().max()) <= 1e-5 * float(gd.abs().max()) + 1e-12, n
     head_weight = "decoder.head_pre.weight" if head == "conv" else "decoder.head.out_conv.weight"
     assert float(g_dense[head_weight].abs().max()) > 0
+
+
+def test_l2_normalize_equals_f_normalize_values_and_gradients():
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(3, 16, 5, 6, generator=g)
+    x[0, :, 0, 0] = 0.0  # zero and below-eps vectors: F.normalize's gradient there is g / eps
+    x[1, :, 2, 3] = 1e-14
+    x[2, :, 4, 5] *= 1e3
+    w = torch.randn(3, 16, 5, 6, generator=g)
+    grads = []
+    for fn in (l2_normalize, F.normalize):
+        xi = x.clone().requires_grad_()
+        y = fn(xi, dim=1)
+        (y * w).sum().backward()
+        grads.append((y.detach(), xi.grad))
+    (y_new, g_new), (y_ref, g_ref) = grads
+    assert torch.equal(y_new, y_ref)
+    torch.testing.assert_close(g_new, g_ref, rtol=1e-5, atol=1e-6 * float(g_ref.abs().max()))
+    assert float(g_ref[0, :, 0, 0].abs().max()) > 1e6  # the g / eps case was really tested
+    xd = torch.randn(2, 4, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: l2_normalize(t, dim=1), (xd,))
+    assert torch.autograd.gradcheck(lambda t: l2_normalize(t, dim=-1), (xd,))
+
+
+def test_model_with_l2_normalize_equals_f_normalize(monkeypatch):
+    img_s, img_t = _pair(9)
+    g = torch.Generator().manual_seed(10)
+    pts = torch.rand(2, 8, 2, generator=g) * (SIZE - 1)
+    runs = []
+    for plain in (False, True):
+        if plain:  # the model's normalisation as it was: F.normalize, autograd's backward
+            monkeypatch.setattr(matcher.model, "_unit_descriptors", lambda t: F.normalize(t.float(), dim=1))
+        model = build_model(dataclasses.replace(PRESETS["tiny"], img_size=SIZE), seed=0).train()
+        d_s, d_t = model(img_s, img_t)
+        out = rmsr_loss(d_s, d_t, pts, pts.flip(1))
+        out.loss.backward()
+        runs.append((d_s, d_t, out.loss.item(), {n: p.grad for n, p in model.named_parameters()}))
+    (s_new, t_new, l_new, g_new), (s_ref, t_ref, l_ref, g_ref) = runs
+    assert all(torch.equal(s_new[n], s_ref[n]) and torch.equal(t_new[n], t_ref[n]) for n in s_ref)
+    assert l_new == l_ref
+    for n, gr in g_ref.items():
+        assert float((g_new[n] - gr).abs().max()) <= 1e-5 * float(gr.abs().max()) + 1e-12, n
 
 
 def test_real_bladder_pair_runs(tiny):
