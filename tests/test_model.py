@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -10,9 +11,12 @@ import numpy as np
 import pytest
 import timm
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
+import matcher.model
 from endomix.errors import InputError
+from matcher.loss import rmsr_loss
 from matcher.model import (
     PRESETS,
     EndoMatcher,
@@ -22,6 +26,7 @@ from matcher.model import (
     config_from_dict,
     count_parameters,
     images_to_tensor,
+    l2_normalize,
     sample_descriptors,
 )
 
@@ -249,6 +254,119 @@ def test_sample_descriptors_pixel_convention():
     spike[..., 301] = 1.0
     got = sample_descriptors(spike.bfloat16(), torch.tensor([[[301.0, 0.0]]]), 1, normalize=False)
     assert got.dtype == torch.float32 and got.item() == 1.0
+
+
+def _border_points(b: int, k: int, seed: int) -> torch.Tensor:
+    """(b, k, 2) points from a grid of x, y values at and beyond the image border, on and between
+    pixel centres (the loss only uses those inside [-0.5, SIZE - 0.5); the others test the clamping)."""
+    v = torch.tensor([-0.5, -0.2, 0.0, 0.3, 1.0, 1.5, 17.25, 31.0, 31.5, 62.0, 62.7, 63.0, 63.4, -4.0, 70.0])
+    grid = torch.stack(torch.meshgrid(v, v, indexing="xy"), -1).reshape(-1, 2)
+    g = torch.Generator().manual_seed(seed)
+    return torch.stack([grid[torch.randperm(len(grid), generator=g)[:k]] for _ in range(b)])
+
+
+@pytest.mark.parametrize(
+    ("head", "k"),
+    [("conv", 12), ("conv", 225), ("fusion", 40)],
+    ids=["conv-head-on-windows", "conv-head-pre-on-the-map", "fusion-head-align-corners"],
+)
+def test_source_head_at_points_equals_sampling_the_dense_map(head, k):
+    kw = {"full_head": "fusion", "align_corners": True} if head == "fusion" else {}
+    model = build_model(dataclasses.replace(PRESETS["tiny"], img_size=SIZE, **kw), seed=0).train()
+    calls = []
+    if head == "conv":
+        model.decoder.head_pre.register_forward_pre_hook(lambda *_: calls.append(1))
+    img_s, img_t = _pair(3)
+    pts = _border_points(2, k, 4)
+    pts[1, 0] = float("nan")  # padding: sampled at (0, 0), finite
+    with torch.no_grad():
+        d_s, d_t = model(img_s, img_t)
+        calls.clear()
+        s_s, s_t = model(img_s, img_t, pts_s=pts)
+    want = sample_descriptors(d_s[1], torch.nan_to_num(pts, nan=0.0), 1)
+    assert s_s[1].shape == (2, k, 64) and torch.isfinite(s_s[1]).all()
+    assert float((s_s[1] - want).abs().max()) <= 1e-5
+    assert torch.allclose(s_t[1], d_t[1], atol=1e-6)
+    assert all(torch.equal(s_s[n], d_s[n]) and torch.equal(s_t[n], d_t[n]) for n in (2, 4, 8))
+    if head == "conv":  # the 1/2-res conv ran on the whole source map only for the many points
+        assert len(calls) == (1 if k == 12 else 2)
+    if k == 12:  # under bf16 autocast both paths round alike (bf16 itself is ~1e-2 off float32)
+        with torch.no_grad():
+            b_s, _ = model(img_s, img_t, amp_dtype=torch.bfloat16)
+            bs_s, _ = model(img_s, img_t, amp_dtype=torch.bfloat16, pts_s=pts)
+        assert float((bs_s[1] - sample_descriptors(b_s[1], torch.nan_to_num(pts, nan=0.0), 1)).abs().max()) <= 1e-3
+
+
+@pytest.mark.parametrize("head", ["conv", "fusion"])
+def test_source_head_at_points_gives_the_dense_loss_and_gradients(head):
+    kw = {"full_head": "fusion", "align_corners": True} if head == "fusion" else {}
+    cfg = dataclasses.replace(PRESETS["tiny"], img_size=SIZE, **kw)
+    img_s, img_t = _pair(5)
+    pts_s = _border_points(2, 16, 6)
+    g = torch.Generator().manual_seed(7)
+    pts_t = torch.rand(2, 16, 2, generator=g) * (SIZE - 1)
+    valid = torch.ones(2, 16, dtype=torch.bool)
+    valid[1, -3:] = False
+    mask = torch.ones(2, SIZE, SIZE, dtype=torch.bool)
+    mask[:, :, :6] = False
+    runs = []
+    for sampled in (False, True):
+        model = build_model(cfg, seed=0).train()
+        d_s, d_t = model(img_s, img_t, pts_s=pts_s if sampled else None)
+        out = rmsr_loss(d_s, d_t, pts_s, pts_t, valid, mask_t=mask, mask_s=mask)
+        out.loss.backward()
+        runs.append((out, {n: p.grad for n, p in model.named_parameters() if p.grad is not None}))
+    (dense, g_dense), (sampled, g_sampled) = runs
+    assert 10 <= int(dense.kept.sum()) < 32  # border points and the masked band dropped some
+    assert torch.equal(sampled.kept, dense.kept)
+    assert sampled.loss.item() == pytest.approx(dense.loss.item(), rel=1e-5)
+    assert g_sampled.keys() == g_dense.keys() and len(g_dense) > 100
+    for n, gd in g_dense.items():
+        assert float((g_sampled[n] - gd).abs().max()) <= 1e-5 * float(gd.abs().max()) + 1e-12, n
+    head_weight = "decoder.head_pre.weight" if head == "conv" else "decoder.head.out_conv.weight"
+    assert float(g_dense[head_weight].abs().max()) > 0
+
+
+def test_l2_normalize_equals_f_normalize_values_and_gradients():
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(3, 16, 5, 6, generator=g)
+    x[0, :, 0, 0] = 0.0  # zero and below-eps vectors: F.normalize's gradient there is g / eps
+    x[1, :, 2, 3] = 1e-14
+    x[2, :, 4, 5] *= 1e3
+    w = torch.randn(3, 16, 5, 6, generator=g)
+    grads = []
+    for fn in (l2_normalize, F.normalize):
+        xi = x.clone().requires_grad_()
+        y = fn(xi, dim=1)
+        (y * w).sum().backward()
+        grads.append((y.detach(), xi.grad))
+    (y_new, g_new), (y_ref, g_ref) = grads
+    assert torch.equal(y_new, y_ref)
+    torch.testing.assert_close(g_new, g_ref, rtol=1e-5, atol=1e-6 * float(g_ref.abs().max()))
+    assert float(g_ref[0, :, 0, 0].abs().max()) > 1e6  # the g / eps case was really tested
+    xd = torch.randn(2, 4, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: l2_normalize(t, dim=1), (xd,))
+    assert torch.autograd.gradcheck(lambda t: l2_normalize(t, dim=-1), (xd,))
+
+
+def test_model_with_l2_normalize_equals_f_normalize(monkeypatch):
+    img_s, img_t = _pair(9)
+    g = torch.Generator().manual_seed(10)
+    pts = torch.rand(2, 8, 2, generator=g) * (SIZE - 1)
+    runs = []
+    for plain in (False, True):
+        if plain:  # the model's normalisation as it was: F.normalize, autograd's backward
+            monkeypatch.setattr(matcher.model, "_unit_descriptors", lambda t: F.normalize(t.float(), dim=1))
+        model = build_model(dataclasses.replace(PRESETS["tiny"], img_size=SIZE), seed=0).train()
+        d_s, d_t = model(img_s, img_t)
+        out = rmsr_loss(d_s, d_t, pts, pts.flip(1))
+        out.loss.backward()
+        runs.append((d_s, d_t, out.loss.item(), {n: p.grad for n, p in model.named_parameters()}))
+    (s_new, t_new, l_new, g_new), (s_ref, t_ref, l_ref, g_ref) = runs
+    assert all(torch.equal(s_new[n], s_ref[n]) and torch.equal(t_new[n], t_ref[n]) for n in s_ref)
+    assert l_new == l_ref
+    for n, gr in g_ref.items():
+        assert float((g_new[n] - gr).abs().max()) <= 1e-5 * float(gr.abs().max()) + 1e-12, n
 
 
 def test_real_bladder_pair_runs(tiny):
