@@ -397,31 +397,36 @@ def goal_lines(summary: dict) -> list[str]:
 
 
 def plot_curves(o: Path, arms: str, seeds: tuple[int, ...], path: Path) -> None:
-    """Validation PCK@10 (mean of the validation domains) against the step, every run of the experiment."""
+    """Validation PCK@10 against the step for every run, one panel per validation domain (each stage
+    validates on the domains of its own label types, so (a) has only the synthetic panel, (d) only the
+    depth one and (c) moves from the first to the second at its stage change)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     colours = {"a": "tab:blue", "b": "tab:orange", "c": "tab:green", "d": "tab:red"}
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    domains = (("val-synthetic", "synthetic pairs of simulated frames"), ("val-depth", "exact depth labels"))
+    fig, axes = plt.subplots(1, len(domains), figsize=(13, 4.5))
     for run_dir in sorted((o / "runs").glob("*-s[0-9]")):
         name = run_dir.name
         arm, warp = name[0], "-warp-" in name
         rows = history(o, name)
         if arm not in arms or not rows:
             continue
-        steps = [r["global_step"] for r in rows]
-        for ax, key in zip(axes, ("pck@10", "pck@5"), strict=True):
-            ax.plot(steps, [r["val"]["mean"][key] for r in rows], color=colours[arm],
-                    ls="--" if warp else "-", alpha=0.85, label=name)
-    for ax, key in zip(axes, ("PCK@10", "PCK@5"), strict=True):
+        for ax, (dom, _) in zip(axes, domains, strict=True):
+            pts = [(r["global_step"], r["val"][dom]["pck@10"]) for r in rows
+                   if r["val"].get(dom, {}).get("pck@10") is not None]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), color=colours[arm], ls="--" if warp else "-", alpha=0.8,
+                        marker=".", label=name)
+    for ax, (dom, title) in zip(axes, domains, strict=True):
         ax.set_xlabel("optimiser step")
-        ax.set_ylabel(f"validation {key} (%, 128 px)")
+        ax.set_ylabel("validation PCK@10 (%, 128 px)")
+        ax.set_title(f"{dom}: {title}")
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=6, ncol=2)
-    fig.suptitle("Validation curves (simulated colon 4 + bronchus 5: depth labels and synthetic pairs); "
-                 "dashed: with the target warp")
+        ax.legend(fontsize=6, ncol=2)
+    fig.suptitle("Validation curves (simulated colon 4 + bronchus 5); dashed: with the target warp")
     fig.tight_layout()
     _save(fig, path)
 
