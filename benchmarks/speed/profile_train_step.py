@@ -54,7 +54,16 @@ def main(argv: list[str] | None = None) -> int:
     sc = _StageRun(stage, data, tr.model, tr.dist, cfg.loss)
     data.train.set_epoch(0)
     data.sampler.set_epoch(0, start_batch=0)
-    it = iter(data.loader)
+    def batches():
+        # Epochs are short (max_steps_per_epoch): go on into the next one rather than stop.
+        epoch = 0
+        while True:
+            data.train.set_epoch(epoch)
+            data.sampler.set_epoch(epoch, start_batch=0)
+            yield from data.loader
+            epoch += 1
+
+    it = batches()
     parts: dict[str, list[float]] = {"data": [], "step": [], "solve_step": []}
     per_step: list[dict] = []
     for i in range(a.steps + 2):
