@@ -55,9 +55,17 @@ def make_step(preset: str, batch: int, size: int, mgda: bool, device=None, bf16:
         dist=DistContext(device=dev),
         bf16=bf16,
     )
+    batch_d = random_batch(batch, size, 2 if mgda else 1, dev)
+    return model, ctx, batch_d
+
+
+def random_batch(batch: int, size: int, domains: int, dev, k: int = 10) -> dict:
+    """A seeded batch of random pairs with ``k`` labelled points each, samples spread over ``domains``
+    (shared with bench_train_memory.py)."""
+    import torch
+
     g = torch.Generator(device=dev).manual_seed(0)
-    k = 10
-    batch_d = {
+    return {
         "image_s": torch.rand(batch, 3, size, size, generator=g, device=dev),
         "image_t": torch.rand(batch, 3, size, size, generator=g, device=dev),
         "mask_s": torch.ones(batch, size, size, dtype=torch.bool, device=dev),
@@ -65,11 +73,8 @@ def make_step(preset: str, batch: int, size: int, mgda: bool, device=None, bf16:
         "pts_s": torch.rand(batch, k, 2, generator=g, device=dev) * (size - 1),
         "pts_t": torch.rand(batch, k, 2, generator=g, device=dev) * (size - 1),
         "valid": torch.ones(batch, k, dtype=torch.bool, device=dev),
-        "domain": (torch.arange(batch, device=dev) % 2)
-        if mgda
-        else torch.zeros(batch, dtype=torch.long, device=dev),
+        "domain": torch.arange(batch, device=dev) % max(1, domains),
     }
-    return model, ctx, batch_d
 
 
 def one(preset: str, batch: int, size: int, mgda: bool, steps: int, threads: int) -> dict:

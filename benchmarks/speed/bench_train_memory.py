@@ -95,18 +95,10 @@ def measure(preset: str, size: int, batch: int, checkpointing: bool, device: str
         p.grad = torch.zeros_like(p)
     opt.step()
     opt.zero_grad(set_to_none=True)
-    g = torch.Generator(device=dev).manual_seed(0)
-    k = 10
-    b = {
-        "image_s": torch.rand(batch, 3, size, size, generator=g, device=dev),
-        "image_t": torch.rand(batch, 3, size, size, generator=g, device=dev),
-        "mask_s": torch.ones(batch, size, size, dtype=torch.bool, device=dev),
-        "mask_t": torch.ones(batch, size, size, dtype=torch.bool, device=dev),
-        "pts_s": torch.rand(batch, k, 2, generator=g, device=dev) * (size - 1),
-        "pts_t": torch.rand(batch, k, 2, generator=g, device=dev) * (size - 1),
-        "valid": torch.ones(batch, k, dtype=torch.bool, device=dev),
-        "domain": torch.arange(batch, device=dev) % max(1, domains),
-    }
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_train import random_batch
+
+    b = random_batch(batch, size, domains, dev)
     grad_bytes = 4 * sum(p.numel() for p in params)
     gc.collect()
     if dev.type == "cuda":
