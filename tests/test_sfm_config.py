@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from endomix.cli import app
 from endomix.config import load_config, override, read_toml
 from endomix.errors import InputError
-from endomix.labels.sfm.config import FLAT_KEYS, TOP_KEYS, SfmConfig, flat_dict, nest_flat
+from endomix.labels.sfm.config import FLAT_KEYS, NEW_FIELDS, TOP_KEYS, SfmConfig, flat_dict, nest_flat
 
 PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
 
@@ -70,10 +70,17 @@ def _leaves(cls: type, prefix: str = "") -> set[str]:
 
 def test_flat_keys_name_every_field_once_and_the_old_defaults_hold():
     assert len(FLAT_KEYS) + len(TOP_KEYS) == 93  # the flat config's fields
-    assert set(FLAT_KEYS.values()) | set(TOP_KEYS) == _leaves(SfmConfig)
+    assert set(FLAT_KEYS.values()) | set(TOP_KEYS) | set(NEW_FIELDS) == _leaves(SfmConfig)
     assert len(set(FLAT_KEYS.values())) == len(FLAT_KEYS)
+    # a config that behaves as before the fields added since has the flat view of before
+    old = override(SfmConfig(), {**NEW_FIELDS, "mapping.ba_global_max_refinements": 5})
+    assert len(flat_dict(old)) == 93
     flat = flat_dict(SfmConfig())
-    assert len(flat) == 93
+    # the defaults of issue 17 differ from that behaviour, so they change the calibration key
+    assert {k: flat[k] for k in NEW_FIELDS} == {"complete.frame_step": 2, "mapping.ba_local_max_refinements": 1,
+                                                 "mapping.ba_local_function_tolerance": 1e-4,
+                                                 "mapping.ba_global_function_tolerance": 1e-5,
+                                                 "mapping.ba_global_ignore_redundant_points": True}
     assert {k: flat[k] for k in OLD_DEFAULTS} == OLD_DEFAULTS
     assert FLAT_KEYS["occlusion_min_count"] == "labels.occlusion.min_count"
     assert FLAT_KEYS["shared_camera"] == "intrinsics.shared_camera.enabled"

@@ -16,6 +16,10 @@ def test_complete_settings_are_validated():
         override(SfmConfig(), {"complete.window": 0}).validate()
     with pytest.raises(InputError, match="complete.min_ncc"):
         override(SfmConfig(), {"complete.min_ncc": 1.5}).validate()
+    with pytest.raises(InputError, match="complete.frame_step must be in"):
+        override(SfmConfig(), {"complete.frame_step": 11}).validate()
+    with pytest.raises(InputError, match="complete.frame_step must be in"):
+        override(SfmConfig(), {"complete.frame_step": 0}).validate()
     SfmConfig(complete_tracks=False).validate()
 
 
@@ -69,6 +73,18 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
     one, two = runs
     assert np.array_equal(one.model.track_xy, two.model.track_xy)
     assert np.array_equal(one.model.track_frames, two.model.track_frames)
+    # every other frame (the default frame_step): exactly the observations of every frame that fall
+    # on even frames, at the same positions, since each alignment depends on its candidate alone
+    half = complete_tracks(refined, by_frame, eroded, cfg.labels, CompleteSettings(
+        window=c.window, frame_step=2, align=RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160),
+                                                            max_shift_px=c.max_shift_px, min_ncc=c.min_ncc)))
+    rows = lambda mm: {(int(p), int(f)): tuple(xy) for p, f, xy in  # noqa: E731
+                       zip(mm.track_point, mm.track_frames, mm.track_xy, strict=True)}
+    orig, full, even = rows(refined), rows(one.model), rows(half.model)
+    added_full = {k: v for k, v in full.items() if k not in orig}
+    added_even = {k: v for k, v in even.items() if k not in orig}
+    assert added_even == {k: v for k, v in added_full.items() if k[1] % 2 == 0}
+    assert 0.3 * len(added_full) < len(added_even) < 0.7 * len(added_full), (len(added_even), len(added_full))
     st = one.stats
     assert st["added"] > 0.2 * st["observations_before"], st
     assert st["observations_after"] == st["observations_before"] + st["added"]

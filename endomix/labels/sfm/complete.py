@@ -51,6 +51,7 @@ class CompleteSettings:
     """Where and how strictly tracks are completed (from :class:`~endomix.labels.sfm.config.CompleteConfig`)."""
 
     window: int = 20            # frames beyond a track's first and last observation that are searched
+    frame_step: int = 1         # only clip frames whose index is a multiple of this are searched
     align: RefineSettings = RefineSettings(max_shift_px=3.0, min_ncc=0.85)
 
 
@@ -64,7 +65,7 @@ class CompletedTracks:
 
 
 def candidates(model: SparseModel, mask: np.ndarray, cfg: LabelConfig,
-               window: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+               window: int, frame_step: int = 1) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Per registered frame index: the points to look for there and their projections
     ``(frame index, point ids, xy)``: usable in the frame (:func:`labels.frame_view` with ``cfg``),
     not observed in it, and within ``window`` frames of the track's ends."""
@@ -77,6 +78,8 @@ def candidates(model: SparseModel, mask: np.ndarray, cfg: LabelConfig,
     tp, n = model.track_point, len(model.points3D)
     out = []
     for i, fid in enumerate(model.frame_ids):
+        if fid % frame_step:
+            continue
         v = frame_view(model, i, mask, cfg)
         near = (first - window <= fid) & (fid <= last + window)
         ids = np.flatnonzero(v.usable & near & ~observed_near(tp, tf, n, int(fid), 0))
@@ -95,7 +98,7 @@ def complete_tracks(model: SparseModel, frames: dict[int, np.ndarray], mask: np.
     results are merged in order, so any thread count gives the same bytes.
     """
     a = s.align
-    todo = candidates(model, mask, cfg, s.window)
+    todo = candidates(model, mask, cfg, s.window, s.frame_step)
     n_cand = int(sum(len(ids) for _, ids, _ in todo))
     ref = reference_observations(model)
     ref_frame = model.track_frames[ref]
@@ -142,7 +145,7 @@ def complete_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarra
     occlusion rules and the thread count; the alignments run on ``device``. Returns the adjusted model
     and the stage's figures."""
     patch = scaled_patch(refine.patch_px, max(model.width, model.height))
-    s = CompleteSettings(window=cfg.window,
+    s = CompleteSettings(window=cfg.window, frame_step=cfg.frame_step,
                          align=RefineSettings(patch_px=patch, max_shift_px=cfg.max_shift_px,
                                               min_ncc=cfg.min_ncc, threads=labels.threads, device=device))
     res = complete_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, labels, s)

@@ -78,7 +78,16 @@ class MappingConfig:
     # each new frame's local BA keeps the model accurate in between (docs/sfm.md "Speed")
     ba_global_frames_ratio: float = 3.0
     ba_global_points_ratio: float = 3.0
-    ba_global_max_refinements: int = 5
+    # refinement and completion bundle-adjust the whole model again, so the mapper's own BAs need
+    # not polish it: one retriangulation + global BA round (COLMAP: 5), local BAs stopping at a
+    # relative cost change of 1e-4 after one round (COLMAP: 0, 2), global ones at 1e-5, and COLMAP's
+    # pruning of redundant points in global BA. Mapping 29.5 s -> 16.9 s on the simulated colon,
+    # the labels unchanged (docs/benchmarks.md, "Default build at video speed")
+    ba_global_max_refinements: int = 1
+    ba_local_max_refinements: int = 1
+    ba_local_function_tolerance: float = 1e-4
+    ba_global_function_tolerance: float = 1e-5
+    ba_global_ignore_redundant_points: bool = True
     # Retry: when the largest model registers fewer than ceil(ratio * frames), map again from each
     # of these initial focal factors (same database and seed) and keep the model with the most
     # frames. A focal guess far above an endoscope's wide-angle focal can make the mapper diverge
@@ -116,6 +125,11 @@ class CompleteConfig:
     but was not detected; found ones become observations, then bundle adjustment again."""
 
     window: int = 20                      # = labels.max_gap: a label pairs frames up to max_gap apart
+    # search only clip frames whose index is a multiple of this: a label needs its point observed
+    # within labels.visibility_window (10) of both frames, and the z-buffer takes points observed
+    # within +-3, so every other frame keeps both dense at half the alignments and a smaller BA
+    # (simulated colon: 1,596 -> 1,544 labels/pair at gaps 11-20, as accurate; docs/sfm.md)
+    frame_step: int = 2
     max_shift_px: float = 3.0             # from the projection: farther is not the same point
     min_ncc: float = 0.85                 # stricter than refinement's 0.8: nothing was detected there
 
@@ -240,9 +254,13 @@ class SfmConfig:
             raise InputError(f"labels.max_gap must be >= 1, got {lab.max_gap}")
         if m.mapper not in ("incremental", "global"):
             raise InputError(f"mapping.mapper must be incremental or global, got {m.mapper!r}")
-        if m.ba_global_frames_ratio <= 1 or m.ba_global_points_ratio <= 1 or m.ba_global_max_refinements < 1:
+        if m.ba_global_frames_ratio <= 1 or m.ba_global_points_ratio <= 1 or m.ba_global_max_refinements < 1 \
+                or m.ba_local_max_refinements < 1:
             raise InputError("mapping.ba_global_frames_ratio and mapping.ba_global_points_ratio must be > 1, "
-                             "mapping.ba_global_max_refinements >= 1")
+                             "mapping.ba_global_max_refinements and mapping.ba_local_max_refinements >= 1")
+        if not (0 <= m.ba_local_function_tolerance < 1 and 0 <= m.ba_global_function_tolerance < 1):
+            raise InputError("mapping.ba_local_function_tolerance and mapping.ba_global_function_tolerance must be "
+                             "in [0, 1) (0: run every iteration)")
         if p.long_gap_step < 1:
             raise InputError(f"pairs.long_gap_step must be >= 1 (1 = long gaps from every frame), got "
                              f"{p.long_gap_step}")
@@ -278,6 +296,10 @@ class SfmConfig:
             raise InputError("refine.max_shift_px and refine.ba_max_error_px must be > 0, refine.min_ncc in [-1, 1]")
         if c.window < 1 or c.max_shift_px <= 0 or not -1 <= c.min_ncc <= 1:
             raise InputError("complete.window must be >= 1, complete.max_shift_px > 0, complete.min_ncc in [-1, 1]")
+        if not 1 <= c.frame_step <= max(1, lab.visibility_window):
+            raise InputError(f"complete.frame_step must be in [1, labels.visibility_window = {lab.visibility_window}] "
+                             f"(farther apart, completed points are not visible in the frames between), got "
+                             f"{c.frame_step}")
         if m.min_registered < 2:
             raise InputError(f"mapping.min_registered must be >= 2, got {m.min_registered}")
         from endomix.labels.sfm.fov_range import parse_fov_range
@@ -365,6 +387,13 @@ def _flat_keys() -> dict[str, str]:
 FLAT_KEYS: dict[str, str] = _flat_keys()
 TOP_KEYS = ("domain", "seed", "device", "mask", "mask_erode_px", "export_colmap", "refine_tracks",
             "complete_tracks")
+# Fields added after the nesting (issue 17), each with the value that reproduces the behaviour before
+# it existed: the flat view holds one under its dotted name only where it differs, so the keys of
+# configs that behave as before stay the same.
+NEW_FIELDS: dict[str, Any] = {
+    "complete.frame_step": 1, "mapping.ba_local_max_refinements": 2, "mapping.ba_local_function_tolerance": 0.0,
+    "mapping.ba_global_function_tolerance": 0.0, "mapping.ba_global_ignore_redundant_points": False,
+}
 
 
 def _get(d: dict[str, Any], dotted: str) -> Any:
@@ -379,7 +408,9 @@ def flat_dict(cfg: SfmConfig) -> dict[str, Any]:
     from endomix.config import to_dict
 
     nested = to_dict(cfg)
-    return {**{k: nested[k] for k in TOP_KEYS}, **{old: _get(nested, new) for old, new in FLAT_KEYS.items()}}
+    added = {k: _get(nested, k) for k, before in NEW_FIELDS.items() if _get(nested, k) != before}
+    return {**{k: nested[k] for k in TOP_KEYS}, **{old: _get(nested, new) for old, new in FLAT_KEYS.items()},
+            **added}
 
 
 def is_flat(d: Any) -> bool:

@@ -67,6 +67,10 @@ def mapper_options(cfg: MappingConfig, seed: int, fixed_intrinsics: bool):
     o.ba_global_frames_ratio = cfg.ba_global_frames_ratio
     o.ba_global_points_ratio = cfg.ba_global_points_ratio
     o.ba_global_max_refinements = cfg.ba_global_max_refinements
+    o.ba_local_max_refinements = cfg.ba_local_max_refinements
+    o.ba_local_function_tolerance = cfg.ba_local_function_tolerance
+    o.ba_global_function_tolerance = cfg.ba_global_function_tolerance
+    m.ba_global_ignore_redundant_points3D = cfg.ba_global_ignore_redundant_points
     if fixed_intrinsics:
         o.ba_refine_focal_length = False
         o.ba_refine_principal_point = False
