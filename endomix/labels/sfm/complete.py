@@ -7,17 +7,19 @@ smaller. A label needs its point observed near both frames (``visibility_window`
 give no long-gap labels, and points whose track is short keep a depth fixed by a short baseline
 (the long-gap misses of docs/sfm.md, "Long gaps").
 
-:func:`complete_tracks` projects every point into each registered frame within ``window`` frames
-of its track's ends where the point is usable (in front, inside the eroded FOV, not occluded in
-that frame's sparse z-buffer: :func:`endomix.labels.sfm.labels.frame_view`) and has no
-observation. The track's reference patch (its middle observation, as in track refinement) is
-aligned there by the same affine ECC, started from the affine map the reconstruction predicts;
-an alignment that ends at or above ``min_ncc`` correlation, within ``max_shift_px`` of the
-projection and inside the FOV becomes a new observation. Bundle adjustment then runs with the
-longer tracks (``colmap.bundle_adjust``, which removes observations it cannot explain), so the
-points' depths come from the longer baselines, and the frames a point is labelled in are frames
-where its patch was found. It is COLMAP's track completion done photometrically instead of by
-keypoint matching, with the patch alignment of Pixel-Perfect SfM (Lindenberger et al., 2021).
+:func:`complete_tracks` projects every point into each registered frame within ``window`` frames of
+its track's ends (only frames whose clip index is a multiple of ``frame_step``: a label needs an
+observation within ``visibility_window`` of its frames, not in each one) where the point is usable
+(in front, inside the eroded FOV, not occluded in that frame's sparse z-buffer:
+:func:`endomix.labels.sfm.labels.frame_view`) and has no observation. The track's reference patch
+(its middle observation, as in track refinement) is aligned there by the same affine ECC, started
+from the affine map the reconstruction predicts; an alignment that ends at or above ``min_ncc``
+correlation, within ``max_shift_px`` of the projection and inside the FOV becomes a new observation.
+Bundle adjustment then runs with the longer tracks (``colmap.bundle_adjust``, which removes
+observations it cannot explain), so the points' depths come from the longer baselines, and the
+frames a point is labelled in are frames where its patch was found. It is COLMAP's track completion
+done photometrically instead of by keypoint matching, with the patch alignment of Pixel-Perfect SfM
+(Lindenberger et al., 2021).
 """
 
 from __future__ import annotations

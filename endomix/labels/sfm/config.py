@@ -82,7 +82,7 @@ class MappingConfig:
     # not polish it: one retriangulation + global BA round (COLMAP: 5), local BAs stopping at a
     # relative cost change of 1e-4 after one round (COLMAP: 0, 2), global ones at 1e-5, and COLMAP's
     # pruning of redundant points in global BA. Mapping 29.5 s -> 16.9 s on the simulated colon,
-    # the labels unchanged (docs/benchmarks.md, "Default build at video speed")
+    # the labels unchanged (docs/sfm.md, "Fewer alignments and lighter mapping")
     ba_global_max_refinements: int = 1
     ba_local_max_refinements: int = 1
     ba_local_function_tolerance: float = 1e-4
@@ -128,7 +128,8 @@ class CompleteConfig:
     # search only clip frames whose index is a multiple of this: a label needs its point observed
     # within labels.visibility_window (10) of both frames, and the z-buffer takes points observed
     # within +-3, so every other frame keeps both dense at half the alignments and a smaller BA
-    # (simulated colon: 1,596 -> 1,544 labels/pair at gaps 11-20, as accurate; docs/sfm.md)
+    # (simulated colon: 1,596 -> 1,544 labels/pair at gaps 11-20, as accurate; docs/sfm.md,
+    # "Fewer alignments and lighter mapping")
     frame_step: int = 2
     max_shift_px: float = 3.0             # from the projection: farther is not the same point
     min_ncc: float = 0.85                 # stricter than refinement's 0.8: nothing was detected there
