@@ -148,6 +148,9 @@ def test_simulated_clip_reconstructs_with_each_learned_seed(built, sim_clip, mat
     assert not man["failures"], man["failures"]
     assert man["seed_matcher"]["chosen"] == matcher and man["seed_matcher"]["device"] == "cpu"
     clip = next(iter(iter_clips(ds)))
+    # the seed each clip ran, and why, is in the manifest too (the seed probe may change it per clip)
+    assert man["seed_matcher"]["per_clip"] == {clip.clip_id: {"matcher": matcher,
+                                                              "reason": f"{matcher} (set by the recipe or --matcher)"}}
     assert len(clip.frame_ids) >= 15, clip.frame_ids
     assert clip.provenance["matcher"] == matcher and clip.provenance["matcher_config"]["max_keypoints"] == 384
     sim = sim_clip[1]

@@ -77,7 +77,8 @@ def test_flat_keys_name_every_field_once_and_the_old_defaults_hold():
     assert len(flat_dict(old)) == 93
     flat = flat_dict(SfmConfig())
     # the defaults of issue 17 differ from that behaviour, so they change the calibration key
-    assert {k: flat[k] for k in NEW_FIELDS} == {"complete.frame_step": 2, "mapping.ba_local_max_refinements": 1,
+    added = {k: flat[k] for k in NEW_FIELDS if k in flat}
+    assert added == {"complete.frame_step": 2, "mapping.ba_local_max_refinements": 1,
                                                  "mapping.ba_local_function_tolerance": 1e-4,
                                                  "mapping.ba_global_function_tolerance": 1e-5,
                                                  "mapping.ba_global_ignore_redundant_points": True}

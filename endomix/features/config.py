@@ -75,6 +75,12 @@ class MatchingConfig:
     # auto on a CPU (docs/sfm.md, "Choosing the seed"): this matcher, with this keypoint budget
     auto_cpu_matcher: str = "sift+aliked-lightglue"
     auto_cpu_max_keypoints: int = 1024
+    # The seed probe (features/probe.py; auto turns it on): a hybrid seed runs its learned matcher
+    # alone, on every pair, in a clip where SIFT finds fewer than this many keypoints per 10,000 px
+    # of the FOV in the median of 8 frames (smooth texture: SimCol3D 37, the real bladder 117, the
+    # simulator 190; docs/sfm.md, "The seed probe"). 0: never.
+    probe: bool = False
+    probe_min_sift_density: float = 60.0
     sift: SiftConfig = field(default_factory=SiftConfig)
     lightglue: LightGlueConfig = field(default_factory=LightGlueConfig)
     loftr: LoftrConfig = field(default_factory=LoftrConfig)
@@ -88,6 +94,7 @@ _RANGES = (
     ("lightglue.depth_confidence", -1, 1, True), ("lightglue.width_confidence", -1, 1, True),
     ("lightglue.max_side", 32, None, True), ("lightglue.batch", 1, None, True),
     ("hybrid_min_sift_matches", 0, None, True), ("loftr.batch", 1, None, True), ("loftr.min_conf", 0, 1, True),
+    ("probe_min_sift_density", 0, None, True),
     ("loftr.max_side", 32, None, True),
 )
 

@@ -92,17 +92,21 @@ def choose_matcher(cfg: MatchingConfig, device: str) -> tuple[MatchingConfig, st
     docs/sfm.md. Any other matcher is returned unchanged.
     """
     if cfg.matcher != "auto":
-        return cfg, f"{cfg.matcher} (set by the recipe or --matcher)"
+        # a probed config is auto's choice, resolved once per build and handed to each clip
+        how = "auto, resolved for this machine" if cfg.probe else "set by the recipe or --matcher"
+        return cfg, f"{cfg.matcher} ({how})"
+    probe = (f"; per clip, the learned matcher alone where SIFT finds < {cfg.probe_min_sift_density:g} keypoints "
+             "per 10,000 FOV px (the seed probe)" if cfg.probe_min_sift_density > 0 else "")
     if device == "cuda":
-        return (replace(cfg, matcher=AUTO_GPU_MATCHER, hybrid_all_pairs=True),
+        return (replace(cfg, matcher=AUTO_GPU_MATCHER, hybrid_all_pairs=True, probe=True),
                 f"auto on a GPU: {AUTO_GPU_MATCHER} on every pair (SIFT's and ALIKED's matches), "
-                f"{cfg.lightglue.max_keypoints} learned keypoints")
+                f"{cfg.lightglue.max_keypoints} learned keypoints{probe}")
     if cfg.auto_cpu_matcher == "sift":
         return replace(cfg, matcher="sift"), "auto on a CPU: sift (auto_cpu_matcher)"
-    out = replace(cfg, matcher=cfg.auto_cpu_matcher,
+    hybrid = "+" in cfg.auto_cpu_matcher
+    out = replace(cfg, matcher=cfg.auto_cpu_matcher, probe=hybrid,
                   lightglue=replace(cfg.lightglue, max_keypoints=cfg.auto_cpu_max_keypoints))
-    how = (f" on pairs where SIFT keeps < {cfg.hybrid_min_sift_matches} matches" if "+" in cfg.auto_cpu_matcher
-           else "")
+    how = f" on pairs where SIFT keeps < {cfg.hybrid_min_sift_matches} matches{probe}" if hybrid else ""
     return out, f"auto on a CPU: {cfg.auto_cpu_matcher}, {cfg.auto_cpu_max_keypoints} learned keypoints{how} (no GPU)"
 
 

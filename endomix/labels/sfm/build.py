@@ -163,11 +163,27 @@ def _build_sfm(clips: list[str | Path], out: Path, cfg: SfmConfig, executor: Exe
                         extra_manifest={"seed_matcher": seed_info, "shared_cameras": shared},
                         prepare=prefetch_seed, locked=True)
     man = record_intrinsics(out, man)
+    man = record_seed_choices(out, man)
     # build_dataset returns once every shard is complete (one clip per shard, failures included)
     if use_cache and not keep_cache and len(man["shards"]) == len(units):
         from endomix.labels.sfm.seed_cache import remove_caches
 
         remove_caches(cache_root, [u["id"] for u in units])
+    return man
+
+
+def record_seed_choices(out: Path, man: dict[str, Any]) -> dict[str, Any]:
+    """Add the seed each clip ran and why (its provenance's ``matcher`` and ``matcher_choice``: the
+    seed probe may change it per clip) to the manifest's ``seed_matcher["per_clip"]``."""
+    from endomix.paths import atomic_write
+    from endomix.shards.clips import iter_clip_meta
+    from endomix.shards.format import MANIFEST_NAME
+
+    per_clip = {meta.clip_id: {"matcher": meta.provenance.get("matcher"),
+                               "reason": meta.provenance.get("matcher_choice")}
+                for s in man["shards"] for meta in iter_clip_meta(out / s["file"])}
+    man = {**man, "seed_matcher": {**man.get("seed_matcher", {}), "per_clip": per_clip}}
+    atomic_write(out / MANIFEST_NAME, json.dumps(man, indent=2, sort_keys=True), out / (MANIFEST_NAME + ".tmp"))
     return man
 
 

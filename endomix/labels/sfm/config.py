@@ -394,6 +394,7 @@ TOP_KEYS = ("domain", "seed", "device", "mask", "mask_erode_px", "export_colmap"
 NEW_FIELDS: dict[str, Any] = {
     "complete.frame_step": 1, "mapping.ba_local_max_refinements": 2, "mapping.ba_local_function_tolerance": 0.0,
     "mapping.ba_global_function_tolerance": 0.0, "mapping.ba_global_ignore_redundant_points": False,
+    "matching.probe": False, "matching.probe_min_sift_density": 60.0,
 }
 
 
@@ -422,7 +423,9 @@ def is_flat(d: Any) -> bool:
 def nest_flat(d: dict[str, Any]) -> dict[str, Any]:
     """An old flat config dict in the nested layout (keys it does not know are kept at the top)."""
     out: dict[str, Any] = {}
-    for k, v in d.items():
+    # a field added since is absent from an older record (and from the flat view where it behaves as
+    # before): it had the value that reproduces that behaviour
+    for k, v in {**NEW_FIELDS, **d}.items():
         target, parts = out, FLAT_KEYS.get(k, k).split(".")
         for part in parts[:-1]:
             target = target.setdefault(part, {})

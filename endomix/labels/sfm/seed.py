@@ -21,6 +21,7 @@ import numpy as np
 from endomix.errors import InputError
 from endomix.features.config import LIGHTGLUE_MATCHERS, MatchingConfig
 from endomix.features.matchers import choose_matcher, make_matcher, match_clip
+from endomix.features.probe import probe_seed
 from endomix.labels.sfm.colmap import parse_camera
 from endomix.labels.sfm.config import SfmConfig
 from endomix.labels.sfm.intrinsics import FocalPrior, focal_prior
@@ -117,6 +118,11 @@ def seed_stage(clip_path: str | Path, cfg: SfmConfig, cache_dir: str | Path | No
     if mask.shape != (h, w):
         raise InputError(f"clip {clip.clip_id}: fov_mask.png is {mask.shape[::-1]}, frames are {w}x{h}")
     parse_camera(cfg.intrinsics.camera, w, h)  # a bad --camera fails before the matching, not after it
+    # before the cache is opened: its key is the seed that actually runs
+    matching, probed = probe_seed(cfg.matching, frames, mask, cfg.mask_erode_px)
+    if probed is not None:
+        log.info("%s: %s", clip.clip_id, probed)
+        cfg, reason = replace(cfg, matching=matching), f"{reason}; {probed}"
     prior = focal_prior(mask, cfg.intrinsics.fov_deg)
     pairs = seed_pairs(cfg, len(frames))
     matcher = make_matcher(cfg.matching, device, cfg.mask_erode_px, cfg.seed)
