@@ -73,15 +73,13 @@ def test_flat_keys_name_every_field_once_and_the_old_defaults_hold():
     assert set(FLAT_KEYS.values()) | set(TOP_KEYS) | set(NEW_FIELDS) == _leaves(SfmConfig)
     assert len(set(FLAT_KEYS.values())) == len(FLAT_KEYS)
     # a config that behaves as before the fields added since has the flat view of before
-    old = override(SfmConfig(), {**NEW_FIELDS, "mapping.ba_global_max_refinements": 5})
+    old = override(SfmConfig(), NEW_FIELDS)
     assert len(flat_dict(old)) == 93
     flat = flat_dict(SfmConfig())
     # the defaults of issue 17 differ from that behaviour, so they change the calibration key
     added = {k: flat[k] for k in NEW_FIELDS if k in flat}
     assert added == {"complete.frame_step": 2, "mapping.ba_local_max_refinements": 1,
-                                                 "mapping.ba_local_function_tolerance": 1e-4,
-                                                 "mapping.ba_global_function_tolerance": 1e-5,
-                                                 "mapping.ba_global_ignore_redundant_points": True}
+                     "mapping.ba_global_ignore_redundant_points": True}
     assert {k: flat[k] for k in OLD_DEFAULTS} == OLD_DEFAULTS
     assert FLAT_KEYS["occlusion_min_count"] == "labels.occlusion.min_count"
     assert FLAT_KEYS["shared_camera"] == "intrinsics.shared_camera.enabled"

@@ -78,15 +78,15 @@ class MappingConfig:
     # each new frame's local BA keeps the model accurate in between (docs/sfm.md "Speed")
     ba_global_frames_ratio: float = 3.0
     ba_global_points_ratio: float = 3.0
-    # refinement and completion bundle-adjust the whole model again, so the mapper's own BAs need
-    # not polish it: one retriangulation + global BA round (COLMAP: 5), local BAs stopping at a
-    # relative cost change of 1e-4 after one round (COLMAP: 0, 2), global ones at 1e-5, and COLMAP's
-    # pruning of redundant points in global BA. Mapping 29.5 s -> 16.9 s on the simulated colon,
-    # the labels unchanged (docs/sfm.md, "Fewer alignments and lighter mapping")
-    ba_global_max_refinements: int = 1
+    # refinement and completion bundle-adjust the whole model again, so the mapper's local BAs stop
+    # after one round (COLMAP: 2) and its global BAs prune redundant points (COLMAP's option). One
+    # global round and BA tolerances of 1e-4 / 1e-5 halved mapping on the 384 px clips, but then a
+    # self-calibration started 6x too long stayed there (tests/test_focal_check.py, 160 px): those
+    # stay COLMAP's (docs/sfm.md, "Fewer alignments and lighter mapping")
+    ba_global_max_refinements: int = 5
     ba_local_max_refinements: int = 1
-    ba_local_function_tolerance: float = 1e-4
-    ba_global_function_tolerance: float = 1e-5
+    ba_local_function_tolerance: float = 0.0
+    ba_global_function_tolerance: float = 0.0
     ba_global_ignore_redundant_points: bool = True
     # Retry: when the largest model registers fewer than ceil(ratio * frames), map again from each
     # of these initial focal factors (same database and seed) and keep the model with the most
