@@ -51,16 +51,18 @@ def _auto_cpu() -> MatchingConfig:
     return m
 
 
-def test_density_separates_smooth_texture(simcol, bladder, sim24):
-    """Measured: SimCol3D 40 keypoints per 10,000 FOV px, the real bladder 117, the simulator's
-    384 px colon 190 (docs/sfm.md, "The seed probe"); the threshold is 60."""
+def test_density_separates_smooth_texture(simcol, bladder, sinus, sim24):
+    """Measured: SimCol3D 40 keypoints per 10,000 FOV px, the real sinus 49, the real bladder 117,
+    the simulator's 384 px colon 190 (docs/sfm.md, "The seed probe"); the threshold is 45, so both
+    real samples keep the hybrid (the sinus lost labels and accuracy with ALIKED alone)."""
     m = MatchingConfig()
     smooth = sift_density(*simcol, m, ERODE)
     real = sift_density(*bladder, m, ERODE)
+    sin = sift_density(sinus[0], sinus[1], m, 10)
     sim = sift_density(sim24[1], sim24[2], m, ERODE)
     assert smooth.frames == 8 and real.frames == 8 and not smooth.capped
-    assert smooth.density < 0.8 * m.probe_min_sift_density, smooth
-    assert real.density > 1.5 * m.probe_min_sift_density, real
+    assert smooth.density < m.probe_min_sift_density < sin.density < real.density, (smooth, sin, real)
+    assert real.density > 2 * m.probe_min_sift_density, real
     assert sim.density > m.probe_min_sift_density, sim
 
 
@@ -78,7 +80,7 @@ def test_probe_switches_auto_to_the_learned_matcher_on_smooth_texture_only(simco
     auto = _auto_cpu()
     m, why = probe_seed(auto, *simcol, ERODE)
     assert m.matcher == "aliked-lightglue"
-    assert m.lightglue == auto.lightglue and "alone on every pair" in why and "< 60" in why
+    assert m.lightglue == auto.lightglue and "alone on every pair" in why and "< 45" in why
     kept, why = probe_seed(auto, *bladder, ERODE)
     assert kept == auto and "kept" in why
     # an explicit hybrid (no probe), a probe turned off, and plain SIFT are never switched

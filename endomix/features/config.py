@@ -77,10 +77,10 @@ class MatchingConfig:
     auto_cpu_max_keypoints: int = 1024
     # The seed probe (features/probe.py; auto turns it on): a hybrid seed runs its learned matcher
     # alone, on every pair, in a clip where SIFT finds fewer than this many keypoints per 10,000 px
-    # of the FOV in the median of 8 frames (smooth texture: SimCol3D 37, the real bladder 117, the
-    # simulator 190; docs/sfm.md, "The seed probe"). 0: never.
+    # of the FOV in the median of 8 frames (smooth texture: SimCol3D 40; the real sinus 49 and
+    # bladder 117, the simulator 190; docs/sfm.md, "The seed probe"). 0: never.
     probe: bool = False
-    probe_min_sift_density: float = 60.0
+    probe_min_sift_density: float = 45.0
     sift: SiftConfig = field(default_factory=SiftConfig)
     lightglue: LightGlueConfig = field(default_factory=LightGlueConfig)
     loftr: LoftrConfig = field(default_factory=LoftrConfig)

@@ -394,7 +394,7 @@ TOP_KEYS = ("domain", "seed", "device", "mask", "mask_erode_px", "export_colmap"
 NEW_FIELDS: dict[str, Any] = {
     "complete.frame_step": 1, "mapping.ba_local_max_refinements": 2, "mapping.ba_local_function_tolerance": 0.0,
     "mapping.ba_global_function_tolerance": 0.0, "mapping.ba_global_ignore_redundant_points": False,
-    "matching.probe": False, "matching.probe_min_sift_density": 60.0,
+    "matching.probe": False, "matching.probe_min_sift_density": 45.0,
 }
 
 
