@@ -67,7 +67,7 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
     by_frame = {int(f): frames[int(f)] for f in refined.frame_ids}
     c = cfg.complete
     runs = [complete_tracks(refined, by_frame, eroded, cfg.labels, CompleteSettings(
-        window=c.window, align=RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160),
+        window=c.window, frame_step=1, align=RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160),
                                               max_shift_px=c.max_shift_px, min_ncc=c.min_ncc, threads=t)))
             for t in (1, 2)]
     one, two = runs

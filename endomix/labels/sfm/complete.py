@@ -53,7 +53,7 @@ class CompleteSettings:
     """Where and how strictly tracks are completed (from :class:`~endomix.labels.sfm.config.CompleteConfig`)."""
 
     window: int = 20            # frames beyond a track's first and last observation that are searched
-    frame_step: int = 1         # only clip frames whose index is a multiple of this are searched
+    frame_step: int = 2         # only clip frames whose index is a multiple of this (CompleteConfig's)
     align: RefineSettings = RefineSettings(max_shift_px=3.0, min_ncc=0.85)
 
 
