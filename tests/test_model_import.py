@@ -220,3 +220,44 @@ def test_cli_from_model_refuses_mapping_options(seq: Path, tmp_path: Path) -> No
     assert res.exit_code == 2 and "--matcher: mapping options" in res.output
     res = CliRunner().invoke(app, ["build-sfm", "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "--from-model" in res.output
+
+
+def test_adjusted_model_read_back_equals_a_full_read(ref) -> None:
+    """Bundle adjustment reads its result back from the tracks it put in (``_read_adjusted``), not
+    observation by observation: the same model as ``_to_numpy``, after an adjustment, with some
+    observations left out and some points deleted; and the exported point colours are each point's
+    mean pixel, as counted observation by observation."""
+    import pycolmap
+
+    from endomix.labels.sfm.colmap.adjust import _adjust
+    from endomix.labels.sfm.colmap.model import _from_numpy, _read_adjusted, _to_numpy, point_colours
+
+    m = scale_model(ref.model, 240, 135)
+    rng = np.random.default_rng(0)
+    xy = (m.track_xy + rng.normal(0, 0.3, m.track_xy.shape)).astype(np.float32)
+    keep = rng.random(len(xy)) > 0.15
+    rec = _from_numpy(m, xy, keep)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    opts.ceres.solver_options.num_threads = 1
+    opts.ceres.solver_options.max_num_iterations = 5
+    _adjust(rec, opts)
+    for pid in sorted(rec.points3D)[::9]:
+        rec.delete_point3D(pid)
+    a = _read_adjusted(rec, m, xy, keep)
+    b = _to_numpy(rec, {int(f) + 1: int(f) for f in m.frame_ids}, m.width, m.height, num_models=1)
+    assert 400 < len(a.points3D) < 570
+    for k in a.__dataclass_fields__:
+        x, y = getattr(a, k), getattr(b, k)
+        assert np.array_equal(x, y) and (not isinstance(x, np.ndarray) or x.dtype == y.dtype), k
+
+    frames = {int(f): cv2.resize(cv2.imread(str(ref.frames[int(f)])), (240, 135)) for f in m.frame_ids}
+    col, ok = point_colours(a, frames)
+    tp = a.track_point
+    for p in range(0, len(a.points3D), 17):
+        px = [frames[int(f)][int(round(float(v[1]))), int(round(float(v[0])))]
+              for f, v in zip(a.track_frames[tp == p], a.track_xy[tp == p], strict=True)
+              if 0 <= round(float(v[0])) < 240 and 0 <= round(float(v[1])) < 135]
+        assert ok[p] == bool(px)
+        if px:
+            assert np.array_equal(col[p], np.clip(np.rint(np.mean(px, axis=0)), 0, 255).astype(np.uint8)), p

@@ -165,8 +165,7 @@ class ShardWriter:
         assert self._clips is not None, "use ShardWriter as a context manager"
         if rec.clip_id in self._clips:
             raise InputError(f"duplicate clip id {rec.clip_id!r} in one shard")
-        encoded = (None if self.encoding == "raw"
-                   else [encode_frame(f, self.encoding, self.jpeg_quality) for f in rec.frames])
+        encoded = None if self.encoding == "raw" else self._encode(rec.frames)
         needed = self._estimate(rec, encoded)
         if shutil.disk_usage(self.tmp.parent).free < needed + _HEADROOM:
             raise disk_full(self.tmp, needed + _HEADROOM + self._size())
@@ -176,6 +175,14 @@ class ShardWriter:
             if is_no_space(exc):
                 raise disk_full(self.tmp, needed + _HEADROOM + self._size(), exc) from None
             raise
+
+    def _encode(self, frames) -> list[np.ndarray]:
+        """Every frame encoded, in two threads (OpenCV releases the GIL; each frame's bytes depend on
+        that frame alone, and they are gathered in order)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(2) as ex:
+            return list(ex.map(lambda f: encode_frame(f, self.encoding, self.jpeg_quality), frames))
 
     @staticmethod
     def _estimate(rec: ClipRecord, encoded: list[np.ndarray] | None) -> int:

@@ -13,8 +13,8 @@ from endomix.labels.sfm.colmap.model import (
     SparseModel,
     _colour_points,
     _from_numpy,
+    _read_adjusted,
     _set_colmap_logging,
-    _to_numpy,
     reprojection_residuals,
 )
 
@@ -62,10 +62,9 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     # (relative), Ceres's own criterion
     opts.ceres.solver_options.function_tolerance = float(function_tolerance)
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    id_to_frame = {int(f) + 1: int(f) for f in model.frame_ids}
     _adjust(rec, opts)
     # drop the observations the adjusted model does not explain (COLMAP's filter), adjust again
-    mid = _to_numpy(rec, id_to_frame, model.width, model.height, num_models=model.num_models)
+    mid = _read_adjusted(rec, model, track_xy, keep)
     keep = reprojection_residuals(mid) <= max_reproj_error
     log.debug("bundle adjustment: %d of %d observations beyond %.2f px removed", int((~keep).sum()), len(keep),
               max_reproj_error)
@@ -78,11 +77,11 @@ def bundle_adjust(model: SparseModel, track_xy: np.ndarray, fixed_intrinsics: bo
     for pid in bad:
         rec.delete_point3D(pid)
     log.debug("bundle adjustment: %d points beyond %.2f px after the second pass removed", len(bad), max_reproj_error)
+    out = _read_adjusted(rec, mid, mid.track_xy, keep)
     if export_dir is not None:
         if frames is not None:
-            _colour_points(rec, {iid: frames[f] for iid, f in id_to_frame.items()})
+            _colour_points(rec, out, {int(f): frames[int(f)] for f in model.frame_ids})
         rec.write(str(export_dir))
-    out = _to_numpy(rec, id_to_frame, model.width, model.height, num_models=model.num_models)
     out.init_focal_factor = model.init_focal_factor
     out.mapping_attempts = model.mapping_attempts
     return out

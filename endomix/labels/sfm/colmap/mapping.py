@@ -213,7 +213,7 @@ def reconstruct(graph: KeypointGraph, frame_ids: np.ndarray, width: int, height:
         if export_dir is not None:
             Path(export_dir).mkdir(parents=True, exist_ok=True)
             if frames is not None:
-                _colour_points(rec, {iid: frames[i] for i, iid in enumerate(image_ids)})
+                _colour_points(rec, model, {int(frame_ids[i]): frames[i] for i in range(len(image_ids))})
             rec.write(str(export_dir))
             shutil.copyfile(db_path, Path(export_dir) / "database.db")
     return model

@@ -128,16 +128,61 @@ def _from_numpy(model: SparseModel, track_xy: np.ndarray, keep: np.ndarray):
                              image_id=int(fid) + 1)
         T = model.cam_from_world[i]
         rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
-    o = model.track_offsets
+    # each point's kept observations as plain ints (numpy scalars per element were most of the time)
+    kept = np.flatnonzero(np.asarray(keep, bool))
+    point = model.track_point[kept]
+    image = (model.frame_ids[fi[kept]] + 1).tolist()
+    slots = slot[kept].tolist()
+    bounds = np.searchsorted(point, np.arange(len(model.points3D) + 1)).tolist()
     for p in range(len(model.points3D)):
-        els = [j for j in range(o[p], o[p + 1]) if keep[j]]
-        if len(els) < 2:
+        a, b = bounds[p], bounds[p + 1]
+        if b - a < 2:
             continue
         track = pycolmap.Track()
-        for j in els:
-            track.add_element(int(model.frame_ids[fi[j]]) + 1, int(slot[j]))
+        for j in range(a, b):
+            track.add_element(image[j], slots[j])
         rec.add_point3D(model.points3D[p], track)
     return rec
+
+
+def _read_adjusted(rec, model: SparseModel, track_xy: np.ndarray, keep: np.ndarray) -> SparseModel:
+    """``rec`` = ``_from_numpy(model, track_xy, keep)`` after bundle adjustment (and point deletions)
+    back as a :class:`SparseModel`, equal to :func:`_to_numpy` of it (tested) without reading its
+    tracks: an adjustment moves poses, points and intrinsics but no observation, so the tracks are
+    the kept observations of the points that remain. Reading them observation by observation was most
+    of the time of a track completion's adjustment."""
+    cam = next(iter(rec.cameras.values()))
+    K = np.asarray(cam.calibration_matrix(), np.float64).copy()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    params = np.asarray(cam.params, np.float64).copy()
+    dist = params[list(cam.extra_params_idxs())] if len(cam.extra_params_idxs()) else np.zeros(0)
+    T = np.tile(np.eye(4), (len(model.frame_ids), 1, 1))
+    for i, fid in enumerate(model.frame_ids):
+        T[i, :3, :4] = np.asarray(rec.images[int(fid) + 1].cam_from_world().matrix(), np.float64)
+    keep = np.asarray(keep, bool)
+    tp = model.track_point
+    n_kept = np.bincount(tp[keep], minlength=len(model.points3D))
+    made = np.flatnonzero(n_kept >= 2)              # the points _from_numpy added, ids 1, 2, ... in order
+    alive = np.array([rec.exists_point3D(int(k) + 1) for k in range(len(made))], bool)
+    src = made[alive]
+    pids = np.flatnonzero(alive) + 1
+    xyz = np.array([rec.points3D[int(q)].xyz for q in pids], np.float64).reshape(-1, 3)
+    err = np.array([rec.points3D[int(q)].error for q in pids], np.float64)
+    new_id = np.full(len(model.points3D), -1)
+    new_id[src] = np.arange(len(src))
+    obs = np.flatnonzero(keep & (new_id[tp] >= 0))
+    # each track by frame, then observation order (as _to_numpy sorts by frame, image, 2D point)
+    obs = obs[np.lexsort((obs, model.track_frames[obs], new_id[tp[obs]]))]
+    counts = np.bincount(new_id[tp[obs]], minlength=len(src))
+    xy = (np.asarray(track_xy, np.float64)[obs] + 0.5) - 0.5   # as COLMAP holds them, then ours
+    return SparseModel(
+        width=model.width, height=model.height, frame_ids=model.frame_ids.copy(), cam_from_world=T, K=K,
+        camera_model=str(cam.model_name), camera_params=params, dist=np.asarray(dist, np.float64),
+        points3D=xyz, point_errors=err, track_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        track_frames=model.track_frames[obs].astype(np.int64), track_xy=xy.astype(np.float32),
+        mean_reprojection_error=float(rec.compute_mean_reprojection_error()), num_models=model.num_models,
+    )
 
 
 def reprojection_residuals(model: SparseModel) -> np.ndarray:
@@ -154,21 +199,37 @@ def reprojection_residuals(model: SparseModel) -> np.ndarray:
     return out
 
 
-def _colour_points(rec, image_of: dict[int, np.ndarray]) -> None:
-    """Set every 3D point's colour to the mean RGB of the frame pixels at its observations."""
-    for pid in rec.points3D:
-        p = rec.points3D[pid]
-        acc = np.zeros(3)
-        n = 0
-        for e in p.track.elements:
-            img = image_of[e.image_id]
-            x, y = rec.images[e.image_id].points2D[e.point2D_idx].xy - 0.5  # COLMAP -> integer centres
-            c, r = int(round(x)), int(round(y))
-            if 0 <= r < img.shape[0] and 0 <= c < img.shape[1]:
-                acc += img[r, c, :3]
-                n += 1
-        if n:
-            p.color = np.clip(np.rint(acc / n), 0, 255).astype(np.uint8)
+def point_colours(model: SparseModel, frames: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's colour, the mean RGB of the frame pixels at its observations (rounded to the
+    nearest pixel, those inside the frame; ``frames`` by clip frame index): ``(colours (P,3) uint8,
+    coloured (P,) bool)``, False where no observation fell inside its frame."""
+    n = len(model.points3D)
+    acc = np.zeros((n, 3))
+    cnt = np.zeros(n, np.int64)
+    tp = model.track_point
+    xy = np.asarray(model.track_xy, np.float64)
+    for f in np.unique(model.track_frames):
+        img = frames[int(f)]
+        sel = np.flatnonzero(model.track_frames == f)
+        c, r = np.rint(xy[sel, 0]).astype(np.int64), np.rint(xy[sel, 1]).astype(np.int64)
+        ok = (r >= 0) & (r < img.shape[0]) & (c >= 0) & (c < img.shape[1])
+        sel, c, r = sel[ok], c[ok], r[ok]
+        # sums of integers: exact in float64 whatever the order
+        np.add.at(acc, tp[sel], img[r, c, :3].astype(np.float64))
+        np.add.at(cnt, tp[sel], 1)
+    coloured = cnt > 0
+    out = np.zeros((n, 3), np.uint8)
+    out[coloured] = np.clip(np.rint(acc[coloured] / cnt[coloured, None]), 0, 255).astype(np.uint8)
+    return out, coloured
+
+
+def _colour_points(rec, model: SparseModel, frames: dict[int, np.ndarray]) -> None:
+    """Set the colour of every 3D point of ``rec`` (point ids in the order of ``model``'s points, as
+    :func:`_to_numpy` reads them) to :func:`point_colours`."""
+    colours, coloured = point_colours(model, frames)
+    for k, pid in enumerate(sorted(rec.points3D)):
+        if coloured[k]:
+            rec.points3D[pid].color = colours[k]
 
 
 def load_model(model_dir: str | Path, width: int, height: int) -> SparseModel:
