@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -66,13 +67,19 @@ def _set_colmap_logging() -> None:
     pycolmap.logging.minloglevel = 0 if verbose else 2
 
 
-def _to_numpy(rec, id_to_frame: dict[int, int], width: int, height: int, num_models: int) -> SparseModel:
+def _camera_of(rec) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
+    """The first camera of ``rec``, its K (integer pixel centres), parameter vector and distortion."""
     cam = next(iter(rec.cameras.values()))
     K = np.asarray(cam.calibration_matrix(), np.float64).copy()
     K[0, 2] -= 0.5
     K[1, 2] -= 0.5
     params = np.asarray(cam.params, np.float64).copy()
     dist = params[list(cam.extra_params_idxs())] if len(cam.extra_params_idxs()) else np.zeros(0)
+    return cam, K, params, dist
+
+
+def _to_numpy(rec, id_to_frame: dict[int, int], width: int, height: int, num_models: int) -> SparseModel:
+    cam, K, params, dist = _camera_of(rec)
     reg = sorted((id_to_frame[iid], iid) for iid, im in rec.images.items() if im.has_pose)
     frame_ids = np.array([f for f, _ in reg], np.int64)
     poses = np.stack([np.asarray(rec.images[iid].cam_from_world().matrix(), np.float64) for _, iid in reg])
@@ -151,12 +158,7 @@ def _read_adjusted(rec, model: SparseModel, track_xy: np.ndarray, keep: np.ndarr
     tracks: an adjustment moves poses, points and intrinsics but no observation, so the tracks are
     the kept observations of the points that remain. Reading them observation by observation was most
     of the time of a track completion's adjustment."""
-    cam = next(iter(rec.cameras.values()))
-    K = np.asarray(cam.calibration_matrix(), np.float64).copy()
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
-    params = np.asarray(cam.params, np.float64).copy()
-    dist = params[list(cam.extra_params_idxs())] if len(cam.extra_params_idxs()) else np.zeros(0)
+    cam, K, params, dist = _camera_of(rec)
     T = np.tile(np.eye(4), (len(model.frame_ids), 1, 1))
     for i, fid in enumerate(model.frame_ids):
         T[i, :3, :4] = np.asarray(rec.images[int(fid) + 1].cam_from_world().matrix(), np.float64)
