@@ -58,6 +58,36 @@ def test_focal_check_on_a_simulated_clip_flags_a_wrong_focal(sim24):
     assert focal_check_flag(1.25 * f_true, chk) and focal_check_flag(0.75 * f_true, chk)
 
 
+def test_focal_check_on_a_subset_of_a_long_clip(sim24):
+    """A clip longer than max_frames is checked on every k-th frame, k the smallest whose steps are
+    SfM pairs: every 5th of a 150-frame clip (gaps 1-3 are pairs, 4 is not, 5 is), every other of the
+    simulated 24-frame clip at max_frames 12, where the check still finds the true focal."""
+    from endomix.features.types import KeypointGraph
+    from endomix.labels.sfm.intrinsics import check_frames
+    from endomix.labels.sfm.seed import seed_pairs
+
+    cfg = SfmConfig()
+    assert cfg.intrinsics.focal_check.factors and cfg.intrinsics.focal_check.max_frames == 20  # on by default
+
+    def graph(n):
+        return KeypointGraph([np.zeros((0, 2), np.float32)] * n, seed_pairs(cfg, n), [], [])
+
+    assert np.array_equal(check_frames(graph(150), 40), np.arange(0, 150, 5))
+    assert np.array_equal(check_frames(graph(35), 40), np.arange(35))
+    assert np.array_equal(check_frames(graph(150), 0), np.arange(150))
+    # no step that keeps the chain connected: every frame
+    g = KeypointGraph([np.zeros((0, 2), np.float32)] * 60, np.array([[i, i + 1] for i in range(59)], np.int32), [], [])
+    assert len(check_frames(g, 20)) == 60
+    with pytest.raises(Exception, match="intrinsics.focal_check.max_frames"):
+        override(SfmConfig(), {"intrinsics.focal_check.max_frames": 5}).validate()
+
+    sim, frames, mask = sim24
+    f_true = float(np.loadtxt(sim / "K.txt")[0, 0])
+    chk = _check(frames, mask, override(SIFT_CHECK, {"intrinsics.focal_check.max_frames": 12}))
+    assert chk["frames"] == 12 and chk["frame_step"] == 2
+    assert chk["determined"] and abs(chk["median"] / f_true - 1) < 0.05, chk
+
+
 def test_focal_check_on_the_real_sinus_clip(shared_data: Path):
     """35 real frames at 240 px with the dataset's mask: a wrong focal is flagged (the clip either does
     not determine its focal, which is flagged too, or determines one far from the wrong one)."""

@@ -36,7 +36,7 @@ RECIPE_VALUES = {
                     "min_registered_ratio": 0.5, "min_corr_per_pair": 50},
     "sfm_fast.toml": {"matcher": "sift", "max_gap": 20, "refine_tracks": False, "complete_tracks": False,
                       "affine_check_px": 1.5, "occlusion_min_count": 2},
-    "sfm_focal_check.toml": {"focal_check_factors": [1.2, 0.6, 0.35]},
+    "sfm_focal_check.toml": {"focal_check_factors": [1.2, 0.6, 0.35], "intrinsics.focal_check.max_frames": 0},
 }
 
 # Defaults of the flat config before the nesting (a sample across every table): the nesting moved them,
@@ -55,7 +55,7 @@ OLD_DEFAULTS = {
     "occlusion_radius_px": 4.0, "occlusion_min_count": 1, "ransac_px": 1.0, "affine_check_k": 10,
     "affine_check_px": 0.75, "min_corr_per_pair": 50, "label_threads": 2, "fov_deg": [60.0, 170.0],
     "intrinsics_policy": "remap", "max_pincushion": 0.1, "mask": None, "shared_camera": True,
-    "shared_camera_clips": 3, "shared_camera_candidates": 8, "focal_check_factors": [],
+    "shared_camera_clips": 3, "shared_camera_candidates": 8,
     "focal_check_max_spread": 0.1, "refine_principal_point": False,
 }
 
@@ -79,8 +79,10 @@ def test_flat_keys_name_every_field_once_and_the_old_defaults_hold():
     # the defaults of issue 17 differ from that behaviour, so they change the calibration key
     added = {k: flat[k] for k in NEW_FIELDS if k in flat}
     assert added == {"complete.frame_step": 2, "mapping.ba_local_max_refinements": 1,
-                     "mapping.ba_global_ignore_redundant_points": True}
+                     "mapping.ba_global_ignore_redundant_points": True, "intrinsics.focal_check.max_frames": 20}
     assert {k: flat[k] for k in OLD_DEFAULTS} == OLD_DEFAULTS
+    # the one default changed on purpose (issue 18): the focal check is on, on at most 20 frames
+    assert flat["focal_check_factors"] == [1.2, 0.6, 0.35]
     assert FLAT_KEYS["occlusion_min_count"] == "labels.occlusion.min_count"
     assert FLAT_KEYS["shared_camera"] == "intrinsics.shared_camera.enabled"
     assert FLAT_KEYS["label_threads"] == "labels.threads"
@@ -128,7 +130,10 @@ def test_a_mix_source_option_in_the_flat_layout_is_refused_and_a_nested_one_merg
 @pytest.mark.parametrize("name", sorted(RECIPE_VALUES))
 def test_every_recipe_keeps_its_values(name):
     cfg = load_config(SfmConfig, PIPELINES / name, section="build_sfm")
-    assert flat_dict(cfg) == {**flat_dict(SfmConfig()), **RECIPE_VALUES[name]}
+    expected = {**flat_dict(SfmConfig()), **RECIPE_VALUES[name]}
+    # a field added since the nesting is in the flat view only where it differs from its old behaviour
+    expected = {k: v for k, v in expected.items() if k not in NEW_FIELDS or v != NEW_FIELDS[k]}
+    assert flat_dict(cfg) == expected
 
 
 def test_every_recipe_with_an_sfm_table_is_checked():

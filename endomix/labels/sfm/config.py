@@ -185,11 +185,14 @@ class FocalCheckConfig:
     one) is mapped again with SIMPLE_PINHOLE self-calibration from each of these initial focal factors
     (x max(W, H)); when their focals spread by more than ``max_spread`` the clip does not determine its
     focal, and `endomix audit` flags it (as it flags a focal more than ``max_spread`` from theirs when
-    they agree). () turns it off: it is off by default because it maps a clip three more times
-    (+50-80% mapping time; issue 17 puts speed first); pipelines/sfm_focal_check.toml turns it on."""
+    they agree). A clip longer than ``max_frames`` is checked on every k-th frame (the smallest k whose
+    steps are all SfM pairs, so the subset stays connected): a simulated 150-frame clip on its 15
+    frames at gap 10 cost 0.6 s, where every frame cost 62 s, for the same focal within 0.9%. 0: every
+    frame. () turns the check off."""
 
-    factors: tuple[float, ...] = ()
+    factors: tuple[float, ...] = (1.2, 0.6, 0.35)
     max_spread: float = 0.1
+    max_frames: int = 20
 
 
 @dataclass(frozen=True)
@@ -287,6 +290,9 @@ class SfmConfig:
             raise InputError(f"intrinsics.focal_check.factors must be at most 4 values > 0, got {fc.factors}")
         if not 0 < fc.max_spread < 1:
             raise InputError(f"intrinsics.focal_check.max_spread must be in (0, 1), got {fc.max_spread}")
+        if fc.max_frames < 0 or 0 < fc.max_frames < 10:
+            raise InputError(f"intrinsics.focal_check.max_frames must be 0 (every frame) or >= 10, got "
+                             f"{fc.max_frames}")
         if m.init_focal_factor <= 0:
             raise InputError(f"mapping.init_focal_factor must be > 0, got {m.init_focal_factor}")
         if r.patch_px < 5 or r.patch_px % 2 == 0:
@@ -394,7 +400,7 @@ TOP_KEYS = ("domain", "seed", "device", "mask", "mask_erode_px", "export_colmap"
 NEW_FIELDS: dict[str, Any] = {
     "complete.frame_step": 1, "mapping.ba_local_max_refinements": 2, "mapping.ba_local_function_tolerance": 0.0,
     "mapping.ba_global_function_tolerance": 0.0, "mapping.ba_global_ignore_redundant_points": False,
-    "matching.probe": False, "matching.probe_min_sift_density": 45.0,
+    "matching.probe": False, "matching.probe_min_sift_density": 45.0, "intrinsics.focal_check.max_frames": 0,
 }
 
 

@@ -207,36 +207,75 @@ def trust_intrinsics(model: SparseModel, graph: Any, camera: CameraSpec, prior: 
     return model, {**info, "status": "suspect", "suspect": True}
 
 
+def check_frames(graph: Any, max_frames: int) -> np.ndarray:
+    """The graph images the focal check maps: all of them when there are at most ``max_frames`` (or
+    ``max_frames`` is 0), else every k-th, for the smallest k >= n / max_frames such that each step
+    of k is a pair of the graph (the subset's chain stays connected: with the default SfM pairs, gaps
+    1-3 and 5, 10, 15, 20, and ``max_frames`` 20, a 150-frame clip is checked on its 15 frames at gap
+    10, a 35-frame one on its 18 at gap 2); all of them when no such k exists."""
+    n = len(graph.keypoints)
+    if not max_frames or n <= max_frames:
+        return np.arange(n)
+    pairs = {(int(a), int(b)) for a, b in np.sort(np.asarray(graph.pairs).reshape(-1, 2), axis=1)}
+    for k in range(int(np.ceil(n / max_frames)), n // 3 + 1):
+        ids = np.arange(0, n, k)
+        if all((int(a), int(b)) in pairs for a, b in zip(ids[:-1], ids[1:], strict=True)):
+            return ids
+    return np.arange(n)
+
+
+def _subgraph(graph: Any, ids: np.ndarray) -> Any:
+    """The keypoint graph of images ``ids`` (renumbered 0..) with the pairs among them."""
+    from endomix.features.types import KeypointGraph
+
+    new = np.full(len(graph.keypoints), -1)
+    new[ids] = np.arange(len(ids))
+    pairs = np.asarray(graph.pairs).reshape(-1, 2)
+    sel = np.flatnonzero((new[pairs[:, 0]] >= 0) & (new[pairs[:, 1]] >= 0))
+    return KeypointGraph([graph.keypoints[int(i)] for i in ids], new[pairs[sel]].astype(np.int32).reshape(-1, 2),
+                         [graph.matches[int(k)] for k in sel], [graph.scores[int(k)] for k in sel])
+
+
 def focal_check(graph: Any, frames: list[np.ndarray], need: int, cfg: FocalCheckConfig, mapping: MappingConfig,
                 seed: int, clip_id: str = "") -> dict[str, Any]:
     """Does the clip determine its focal? Map it again (mapping only, same matches and seed) with a
-    SIMPLE_PINHOLE camera self-calibrated from each of ``cfg.factors`` x max(W, H).
+    SIMPLE_PINHOLE camera self-calibrated from each of ``cfg.factors`` x max(W, H), on the frames
+    :func:`check_frames` picks (every frame of a clip of at most ``cfg.max_frames``).
 
     One focal, no distortion to trade it against, independent starts: on a clip that constrains the
     focal they agree (the simulator's 40-frame 256 px clip: 86.2-86.5 px from 1.2, 0.6 and 0.35, the
-    truth 86.9), on one that does not they scatter (a 35-frame real sinus clip: 152-941 px; docs/sfm.md,
-    "Focal check"). Returns the focals of the attempts that registered ``need`` frames, their median
-    and ``spread`` (max / min - 1), and ``determined``: at least two such attempts within
-    ``cfg.max_spread``. `endomix audit` compares the clip's final focal with ``median``.
+    truth 86.9; its 150-frame 384 px colon clip on 15 frames: 131.6 px three times, on 30: 131.4,
+    every frame 130.5), on one that does not they scatter (a 35-frame real sinus clip: 152-941 px; docs/sfm.md,
+    "Focal check"). Returns the focals of the attempts that registered enough frames (``need`` of the
+    clip, in proportion on a subset), their median and ``spread`` (max / min - 1), ``determined``: at
+    least two such attempts within ``cfg.max_spread``, and the ``frames`` checked. `endomix audit`
+    compares the clip's final focal with ``median``.
     """
     h, w = frames[0].shape[:2]
     t0 = time.perf_counter()
+    ids = check_frames(graph, cfg.max_frames)
+    sub = graph if len(ids) == len(graph.keypoints) else _subgraph(graph, ids)
+    need = need if len(ids) == len(frames) else int(np.ceil(need * len(ids) / len(frames)))
     tries = []
     for factor in cfg.factors:
         c = replace(mapping, init_focal_factor=float(factor), retry_focal_factors=())
         try:
-            m = reconstruct(graph, np.arange(len(frames)), w, h, CameraSpec("SIMPLE_PINHOLE"), c, seed)
+            m = reconstruct(sub, ids, w, h, CameraSpec("SIMPLE_PINHOLE"), c, seed)
             tries.append({"init_focal_factor": float(factor), "registered": int(len(m.frame_ids)),
-                          "focal": float(m.K[0, 0]), "mean_reprojection_error": float(m.mean_reprojection_error)})
+                          "focal": float(m.K[0, 0]), "mean_reprojection_error": float(m.mean_reprojection_error),
+                          "counted": bool(len(m.frame_ids) >= need)})
         except InputError as exc:
-            tries.append({"init_focal_factor": float(factor), "registered": 0, "focal": None, "reason": str(exc)})
-    f = np.array([t["focal"] for t in tries if t["focal"] is not None and t["registered"] >= need])
+            tries.append({"init_focal_factor": float(factor), "registered": 0, "focal": None, "reason": str(exc),
+                          "counted": False})
+    f = np.array([t["focal"] for t in tries if t["counted"]])
     out: dict[str, Any] = {"model": "SIMPLE_PINHOLE", "attempts": tries, "max_spread": cfg.max_spread,
+                           "frames": int(len(ids)), "frame_step": int(ids[1] - ids[0]) if len(ids) > 1 else 1,
                            "focals": f.tolist(), "median": float(np.median(f)) if len(f) else None,
                            "spread": float(f.max() / f.min() - 1.0) if len(f) >= 2 and f.min() > 0 else None}
     out["determined"] = bool(out["spread"] is not None and out["spread"] <= cfg.max_spread)
-    log.info("%s: focal check (SIMPLE_PINHOLE from %s x max(W, H)): %s px, %s (%.1f s)", clip_id,
-             ", ".join(f"{x:g}" for x in cfg.factors), ", ".join(f"{x:.1f}" for x in f) or "none",
+    log.info("%s: focal check (SIMPLE_PINHOLE from %s x max(W, H), %d of %d frames): %s px, %s (%.1f s)", clip_id,
+             ", ".join(f"{x:g}" for x in cfg.factors), len(ids), len(frames),
+             ", ".join(f"{x:.1f}" for x in f) or "none",
              "determined" if out["determined"] else "NOT determined by the clip", time.perf_counter() - t0)
     return out
 
@@ -261,13 +300,13 @@ def drop_confounded_distortion(graph: Any, frames: list[np.ndarray], need: int, 
     tol = cfg.max_spread
     if not chk["determined"] or abs(float(model.K[0, 0]) / chk["median"] - 1.0) <= tol:
         return model, info
-    errs = [t["mean_reprojection_error"] for t in chk["attempts"]
-            if t["focal"] is not None and t["registered"] >= need]
+    ok = [t for t in chk["attempts"] if t["counted"]]
+    errs = [t["mean_reprojection_error"] for t in ok]
     if not errs or min(errs) > (1.0 + tol) * float(model.mean_reprojection_error):
         return model, info  # the distortion explains the data better: kept, and the audit flags the focal
     h, w = frames[0].shape[:2]
-    # the check's own attempt nearest the median, mapped again (same factor and seed: the same model)
-    ok = [t for t in chk["attempts"] if t["focal"] is not None and t["registered"] >= need]
+    # the check's own attempt nearest the median, mapped again (same factor and seed: the same model
+    # when the check mapped every frame; on a subset, the clip mapped from the same start)
     pick = min(ok, key=lambda t: abs(t["focal"] - chk["median"]))
     c = replace(mapping, init_focal_factor=pick["init_focal_factor"], retry_focal_factors=())
     exp = _beside(export_dir, ".pinhole")
@@ -280,6 +319,9 @@ def drop_confounded_distortion(graph: Any, frames: list[np.ndarray], need: int, 
         m, again = None, str(exc)
     else:
         again = "" if len(m.frame_ids) >= need else f"registered {len(m.frame_ids)} frames (need {need})"
+        if not again and abs(float(m.K[0, 0]) / chk["median"] - 1.0) > tol:
+            # a check on a subset of the frames, and the whole clip mapped from its start fell elsewhere
+            again = f"its focal {m.K[0, 0]:.1f} px is not the check's either"
     if again:
         if exp is not None:
             shutil.rmtree(exp, ignore_errors=True)
