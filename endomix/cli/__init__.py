@@ -135,4 +135,7 @@ _escape_markup(app)
 
 def main() -> None:
     """Console-script entry point."""
+    from endomix.malloc import limit_arenas
+
+    limit_arenas()  # before any thread starts: bounded memory for the builds' thread pools
     app()
