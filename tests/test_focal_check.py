@@ -134,3 +134,18 @@ def test_self_audit_flags_the_focal_check(tmp_path):
     assert rows["ok"]["flags"] == [] and rows["ok"]["focal_check"]["median"] == 20.0
     assert rows["off"]["flags"] == [focal_check_flag(26.0, chk)] and "+30%" in rows["off"]["flags"][0]
     assert rows["free"]["flags"][0].startswith("focal not determined by the clip")
+
+
+def test_subgraph_keeps_the_pairs_among_the_chosen_images():
+    """KeypointGraph.subgraph: images renumbered in the order given, only pairs with both ends kept,
+    each with its own matches and scores."""
+    from endomix.features.types import KeypointGraph
+
+    kps = [np.full((i + 1, 2), i, np.float32) for i in range(5)]
+    pairs = np.array([[0, 1], [0, 2], [1, 3], [2, 4], [0, 4]], np.int32)
+    matches = [np.full((p + 1, 2), p, np.int64) for p in range(5)]
+    scores = [np.full(p + 1, p, np.float32) for p in range(5)]
+    sub = KeypointGraph(kps, pairs, matches, scores).subgraph(np.array([0, 2, 4]))
+    assert [len(k) for k in sub.keypoints] == [1, 3, 5]
+    assert sub.pairs.tolist() == [[0, 1], [1, 2], [0, 2]] and sub.pairs.dtype == np.int32
+    assert [int(m[0, 0]) for m in sub.matches] == [1, 3, 4] and [float(s[0]) for s in sub.scores] == [1, 3, 4]

@@ -67,3 +67,12 @@ class KeypointGraph:
     def num_matches(self) -> int:
         """Total number of matches over all pairs."""
         return int(sum(len(m) for m in self.matches))
+
+    def subgraph(self, ids: np.ndarray) -> KeypointGraph:
+        """The graph of images ``ids`` (renumbered 0.. in that order) with the pairs among them."""
+        new = np.full(len(self.keypoints), -1)
+        new[ids] = np.arange(len(ids))
+        pairs = np.asarray(self.pairs).reshape(-1, 2)
+        sel = np.flatnonzero((new[pairs[:, 0]] >= 0) & (new[pairs[:, 1]] >= 0))
+        return KeypointGraph([self.keypoints[int(i)] for i in ids], new[pairs[sel]].astype(np.int32).reshape(-1, 2),
+                             [self.matches[int(k)] for k in sel], [self.scores[int(k)] for k in sel])

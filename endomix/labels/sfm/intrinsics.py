@@ -224,18 +224,6 @@ def check_frames(graph: Any, max_frames: int) -> np.ndarray:
     return np.arange(n)
 
 
-def _subgraph(graph: Any, ids: np.ndarray) -> Any:
-    """The keypoint graph of images ``ids`` (renumbered 0..) with the pairs among them."""
-    from endomix.features.types import KeypointGraph
-
-    new = np.full(len(graph.keypoints), -1)
-    new[ids] = np.arange(len(ids))
-    pairs = np.asarray(graph.pairs).reshape(-1, 2)
-    sel = np.flatnonzero((new[pairs[:, 0]] >= 0) & (new[pairs[:, 1]] >= 0))
-    return KeypointGraph([graph.keypoints[int(i)] for i in ids], new[pairs[sel]].astype(np.int32).reshape(-1, 2),
-                         [graph.matches[int(k)] for k in sel], [graph.scores[int(k)] for k in sel])
-
-
 def focal_check(graph: Any, frames: list[np.ndarray], need: int, cfg: FocalCheckConfig, mapping: MappingConfig,
                 seed: int, clip_id: str = "") -> dict[str, Any]:
     """Does the clip determine its focal? Map it again (mapping only, same matches and seed) with a
@@ -254,7 +242,7 @@ def focal_check(graph: Any, frames: list[np.ndarray], need: int, cfg: FocalCheck
     h, w = frames[0].shape[:2]
     t0 = time.perf_counter()
     ids = check_frames(graph, cfg.max_frames)
-    sub = graph if len(ids) == len(graph.keypoints) else _subgraph(graph, ids)
+    sub = graph if len(ids) == len(graph.keypoints) else graph.subgraph(ids)
     need = need if len(ids) == len(frames) else int(np.ceil(need * len(ids) / len(frames)))
     tries = []
     for factor in cfg.factors:
