@@ -34,7 +34,7 @@ def _agreement(pairs, s: RefineSettings) -> tuple[float, np.ndarray, int]:
     for ga, gb in pairs:
         mask = np.ones(gb.shape, np.uint8)
         T, A, x0 = _candidates(ga, gb, rng)
-        xy, cc = align_into_frame(T, frame_tensor(gb, torch.device("cpu")), gb.shape, A, x0, AlignSettings())
+        xy, cc = align_into_frame(T, frame_tensor(gb, torch.device("cpu")), gb.shape, A, x0, AlignSettings(eps=s.eps))
         mine = trusted_many(xy, cc, x0, s, mask)
         for i in range(len(T)):
             r = align_patch(T[i], gb, A[i], x0[i], s)
@@ -50,8 +50,10 @@ def _grey(rgb: np.ndarray) -> np.ndarray:
     return _prepare(rgb, RefineSettings())
 
 
-def test_batched_aligner_agrees_with_opencv_on_real_frames(bladder_frames):
-    s = RefineSettings()
+# at OpenCV's usual stopping rule and at the build's (refine.ecc_eps): both aligners stop on the same rule
+@pytest.mark.parametrize("eps", [1e-4, 1e-3])
+def test_batched_aligner_agrees_with_opencv_on_real_frames(bladder_frames, eps):
+    s = RefineSettings(eps=eps)
     frames = [_grey(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)) for p in bladder_frames[:4]]
     same, d, n = _agreement(list(zip(frames[:-1], frames[1:], strict=True)), s)
     assert n > 600
@@ -64,9 +66,10 @@ def test_batched_aligner_agrees_with_opencv_on_real_frames(bladder_frames):
     assert np.median(d) < 1e-3
 
 
-def test_batched_aligner_agrees_with_opencv_on_simulated_frames(sim24):
+@pytest.mark.parametrize("eps", [1e-4, 1e-3])
+def test_batched_aligner_agrees_with_opencv_on_simulated_frames(sim24, eps):
     _, frames, _ = sim24
-    s = RefineSettings(patch_px=11)
+    s = RefineSettings(patch_px=11, eps=eps)
     grey = [_grey(f) for f in frames]
     pairs = [(grey[i], grey[i + 2]) for i in range(0, 20, 4)]
     same, d, n = _agreement(pairs, s)

@@ -68,7 +68,8 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
     c = cfg.complete
     runs = [complete_tracks(refined, by_frame, eroded, cfg.labels, CompleteSettings(
         window=c.window, frame_step=1, align=RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160),
-                                              max_shift_px=c.max_shift_px, min_ncc=c.min_ncc, threads=t)))
+                                              max_shift_px=c.max_shift_px, min_ncc=c.min_ncc, eps=cfg.refine.ecc_eps,
+                                              threads=t)))
             for t in (1, 2)]
     one, two = runs
     assert np.array_equal(one.model.track_xy, two.model.track_xy)
@@ -77,7 +78,8 @@ def test_completion_adds_true_observations_and_long_gap_labels(sim24):
     # on even frames, at the same positions, since each alignment depends on its candidate alone
     half = complete_tracks(refined, by_frame, eroded, cfg.labels, CompleteSettings(
         window=c.window, frame_step=2, align=RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160),
-                                                            max_shift_px=c.max_shift_px, min_ncc=c.min_ncc)))
+                                                            max_shift_px=c.max_shift_px, min_ncc=c.min_ncc,
+                                                            eps=cfg.refine.ecc_eps)))
     rows = lambda mm: {(int(p), int(f)): tuple(xy) for p, f, xy in  # noqa: E731
                        zip(mm.track_point, mm.track_frames, mm.track_xy, strict=True)}
     orig, full, even = rows(refined), rows(one.model), rows(half.model)

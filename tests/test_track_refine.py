@@ -48,6 +48,9 @@ def test_refine_settings_are_validated():
         override(SfmConfig(), {"refine.patch_px": 16}).validate()
     with pytest.raises(InputError, match="refine.min_ncc"):
         override(SfmConfig(), {"refine.min_ncc": 2.0}).validate()
+    for eps in (0.0, 1.0):
+        with pytest.raises(InputError, match=r"^refine.ecc_eps must be in \(0, 1\)"):
+            override(SfmConfig(), {"refine.ecc_eps": eps}).validate()
     SfmConfig(refine_tracks=True).validate()
     assert SfmConfig().refine.patch_px % 2 == 1
     from endomix.labels.sfm.refine import scaled_patch
@@ -102,9 +105,11 @@ def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24, tmp_pat
     from endomix.labels.sfm.refine import RefineSettings, refine_tracks, scaled_patch
 
     one = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, erode_mask(mask, cfg.mask_erode_px),
-                        RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160), threads=1))
+                        RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160), eps=cfg.refine.ecc_eps,
+                                       threads=1))
     two = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, erode_mask(mask, cfg.mask_erode_px),
-                        RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160), threads=2))
+                        RefineSettings(patch_px=scaled_patch(cfg.refine.patch_px, 160), eps=cfg.refine.ecc_eps,
+                                       threads=2))
     assert np.array_equal(one.xy, two.xy) and np.array_equal(one.aligned, two.aligned)
     assert one.stats["refined"] == stats["refined"]
     # the export is the adjusted model (what re-labelling from DATASET/colmap/<clip> reads)
@@ -125,3 +130,31 @@ def test_refined_tracks_mark_one_surface_point_and_labels_improve(sim24, tmp_pat
     assert np.median(e1) < 0.75 * np.median(e0), (np.median(e0), np.median(e1))
     assert np.mean(e1 <= 3) > np.mean(e0 <= 3) - 0.002, (np.mean(e0 <= 3), np.mean(e1 <= 3))
     assert np.sum(e1 <= 3) > np.sum(e0 <= 3), (np.sum(e0 <= 3), np.sum(e1 <= 3))
+
+
+def test_refinement_and_completion_align_with_the_configured_stopping_rule(monkeypatch):
+    """refine.ecc_eps reaches both stages' aligners (OpenCV's 1e-4 is only the settings' default)."""
+    from types import SimpleNamespace
+
+    from endomix.labels.sfm import complete, refine
+
+    seen = {}
+
+    def stop(name):
+        def f(*args):
+            seen[name] = args[-1]
+            raise RuntimeError("stop here")
+        return f
+
+    monkeypatch.setattr(refine, "refine_tracks", stop("refine"))
+    monkeypatch.setattr(complete, "complete_tracks", stop("complete"))
+    model = SimpleNamespace(width=384, height=384, frame_ids=np.array([0]))
+    cfg = override(SfmConfig(), {"refine.ecc_eps": 2e-3})
+    with pytest.raises(RuntimeError, match="stop here"):
+        refine.refine_model(model, [np.zeros((384, 384, 3), np.uint8)], np.ones((384, 384), np.uint8), cfg.refine,
+                            False)
+    with pytest.raises(RuntimeError, match="stop here"):
+        complete.complete_model(model, [np.zeros((384, 384, 3), np.uint8)], np.ones((384, 384), np.uint8),
+                                cfg.complete, cfg.refine, cfg.labels, False)
+    assert seen["refine"].eps == 2e-3 and seen["complete"].align.eps == 2e-3
+    assert SfmConfig().refine.ecc_eps == 1e-3 and refine.align_settings(seen["refine"]).eps == 2e-3

@@ -100,19 +100,16 @@ def _monomials(S: int, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _hessian_index() -> torch.Tensor:
-    """(36,) where each entry of J^T J lies in the flattened (3,6) products of :func:`_align_chunk`:
-    parameter order p = [a11, a21, a12, a22, tx, ty] (OpenCV's), Jacobian column k = g_k w_k with
+    """(36,) where each entry of J^T J lies in the (6 monomials, 3 gradient products) result of
+    :func:`_align_chunk` flattened to 18 rows (monomial-major): parameter order
+    p = [a11, a21, a12, a22, tx, ty] (OpenCV's), Jacobian column k = g_k w_k with
     g = (gx, gy, gx, gy, gx, gy) and w = (X, X, Y, Y, 1, 1)."""
     g = [0, 1, 0, 1, 0, 1]
     w = ["X", "X", "Y", "Y", "1", "1"]
     mono = {("X", "X"): 0, ("X", "Y"): 1, ("Y", "X"): 1, ("Y", "Y"): 2, ("X", "1"): 3, ("1", "X"): 3,
             ("Y", "1"): 4, ("1", "Y"): 4, ("1", "1"): 5}
     prod = {(0, 0): 0, (0, 1): 1, (1, 0): 1, (1, 1): 2}   # rows: gx^2, gx gy, gy^2
-    return torch.tensor([prod[(g[i], g[j])] * 6 + mono[(w[i], w[j])] for i in range(6) for j in range(6)])
-
-
-# J^T v from the (4,3) products [gx v, gy v] x [X, Y, 1] of two vectors: p order as above
-_PROJ = torch.tensor([0, 3, 1, 4, 2, 5])
+    return torch.tensor([mono[(w[i], w[j])] * 3 + prod[(g[i], g[j])] for i in range(6) for j in range(6)])
 
 
 def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, int], A: np.ndarray,
@@ -138,10 +135,16 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
 
     yy, xx = np.mgrid[0:S, 0:S]
     grid = torch.from_numpy(np.stack([xx.ravel(), yy.ravel(), np.ones(P)]).astype(np.float32)).to(dev)  # (3,P)
+    corners = torch.tensor([[0.0, S - 1.0, 0.0, S - 1.0], [0.0, 0.0, S - 1.0, S - 1.0], [1.0, 1.0, 1.0, 1.0]],
+                           dtype=torch.float32, device=dev)
     m6, m3 = _monomials(S, dev)
+    m6t, m3t = m6.t().contiguous(), m3.t().contiguous()
     hidx = _hessian_index().to(dev)
-    proj = _PROJ.to(dev)
     T = torch.from_numpy(np.ascontiguousarray(templates.reshape(N, P), dtype=np.float32)).to(dev)
+    # the zero-mean template and its norm where every template pixel maps inside its crop (the mask
+    # all ones): the masked form below computes exactly these then, bit for bit
+    T_z = T - T.sum(1, keepdim=True) / torch.full((1, 1), float(P), device=dev)
+    T_n = torch.sqrt((T_z.double() ** 2).sum(1))
     start = torch.from_numpy(x0 - off).to(dev)                     # the centres' start, crop coordinates
     cvec = torch.tensor([c, c, 1.0], dtype=torch.float32, device=dev)
 
@@ -155,31 +158,52 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
         if m == 0:
             break
         M = M_t[act]                                               # (m,2,3)
-        pos = torch.matmul(M, grid)                                 # (m,2,P), crop pixels
-        g = (pos * scale + norm_t[act]).transpose(1, 2).reshape(1, m, P, 2)
+        # the sampling positions normalised for grid_sample: the warp scaled, then shifted by the
+        # crop's corner; grid_sample reads the (m,P,2) view of the transposed product in place
+        Mg = M * scale
+        Mg[:, :, 2:] += norm_t[act]
+        g = torch.matmul(Mg, grid).transpose(1, 2).unsqueeze(0)
         v = torch.nn.functional.grid_sample(frame, g, mode="bilinear", padding_mode="zeros",
-                                            align_corners=True)[0]   # (3,m,P)
-        iw, gx, gy = v[0], v[1], v[2]
+                                            align_corners=True)[0]   # (3,m,P): image, gx, gy
+        iw = v[0]
         # OpenCV masks template pixels whose nearest crop pixel lies outside its crop (weak texture
-        # near a frame's dark border: without the mask 1.5% more decisions differ on the bladder)
-        near = torch.floor(pos + 0.5)
-        inside_px = ((near >= 0) & (near <= last_px[act])).all(dim=1)          # (m,P)
-        # (always the masked form, so that a candidate's arithmetic never depends on its chunk)
-        mf = inside_px.float()
-        cnt = mf.sum(1, keepdim=True).clamp(min=1)
-        gx, gy = gx * mf, gy * mf
-        tm = T[act]
-        tz = (tm - (tm * mf).sum(1, keepdim=True) / cnt) * mf
-        izm = (iw - (iw * mf).sum(1, keepdim=True) / cnt) * mf
-        iz = torch.where(inside_px, izm, iw)                       # OpenCV subtracts on the mask only
-        img_norm = torch.sqrt((izm.double() ** 2).sum(1))
-        tn = torch.sqrt((tz.double() ** 2).sum(1))
+        # near a frame's dark border: without the mask 1.5% more decisions differ on the bladder).
+        # An affine map sends the template inside its crop when its four corners land 1e-3 px
+        # within: then the mask is all ones, and the unmasked arithmetic is the masked one.
+        cp = torch.matmul(M, corners)                               # (m,2,4)
+        lp = last_px[act]
+        inner = ((cp.amin(dim=2) >= -0.499) & (cp.amax(dim=2) <= lp[:, :, 0] + 0.499)).all(dim=1)
+        edge = torch.nonzero(~inner)[:, 0]
+        iz = iw - iw.sum(1, keepdim=True) / torch.full((1, 1), float(P), device=dev)
+        tz, tn = T_z[act], T_n[act]                                 # gathered: written in place below
+        img_norm = torch.sqrt((iz.double() ** 2).sum(1))
+        if len(edge):
+            # the candidates near their crop's border get the masked form, row by row
+            near = torch.floor(torch.matmul(M[edge], grid) + 0.5)   # crop pixels
+            inside_px = ((near >= 0) & (near <= lp[edge])).all(dim=1)           # (e,P)
+            mf = inside_px.float()
+            cnt = mf.sum(1, keepdim=True).clamp(min=1)
+            v[1:, edge] *= mf
+            tm = T[act[edge]]
+            tz_e = (tm - (tm * mf).sum(1, keepdim=True) / cnt) * mf
+            iw_e = iw[edge]
+            izm_e = (iw_e - (iw_e * mf).sum(1, keepdim=True) / cnt) * mf
+            iz[edge] = torch.where(inside_px, izm_e, iw_e)          # OpenCV subtracts on the mask only
+            tz[edge] = tz_e
+            tn[edge] = torch.sqrt((tz_e.double() ** 2).sum(1))
+            img_norm[edge] = torch.sqrt((izm_e.double() ** 2).sum(1))
+        gx, gy = v[1], v[2]
         corr = (tz * iz).sum(1).double()
-        Hs = torch.matmul(torch.stack([gx * gx, gx * gy, gy * gy], dim=1), m6).flatten(1)[:, hidx]
-        Hs = Hs.view(m, 6, 6).double()
-        pr = torch.matmul(torch.stack([gx * iz, gy * iz, gx * tz, gy * tz], dim=1), m3)   # (m,4,3)
-        ip = pr[:, :2].flatten(1)[:, proj].double()                 # J^T i
-        tp = pr[:, 2:].flatten(1)[:, proj].double()                 # J^T t
+        # J^T J and J^T i, J^T t as products of gradient products with the grid's monomials, one
+        # BLAS product each with the candidates along its long side (3x faster than (m,k,P) x (P,6))
+        X = torch.empty((7, m, P), dtype=torch.float32, device=dev)
+        for k, (a, b) in enumerate(((gx, gx), (gx, gy), (gy, gy), (gx, iz), (gy, iz), (gx, tz), (gy, tz))):
+            torch.mul(a, b, out=X[k])
+        H3 = torch.matmul(m6t, X[:3].view(3 * m, P).t())           # (6, 3m)
+        Hs = H3.view(18, m)[hidx].t().reshape(m, 6, 6).double()
+        pr = torch.matmul(m3t, X[3:].view(4 * m, P).t()).view(3, 2, 2, m)  # (monomial, i|t, gx|gy, cand)
+        ip = pr[:, 0].reshape(6, m).t().double()                   # J^T i, p order
+        tp = pr[:, 1].reshape(6, m).t().double()                   # J^T t
         last[act] = rho[act]
         rho_a = corr / (img_norm * tn)
         rho[act] = rho_a

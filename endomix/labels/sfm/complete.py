@@ -149,7 +149,8 @@ def complete_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarra
     patch = scaled_patch(refine.patch_px, max(model.width, model.height))
     s = CompleteSettings(window=cfg.window, frame_step=cfg.frame_step,
                          align=RefineSettings(patch_px=patch, max_shift_px=cfg.max_shift_px,
-                                              min_ncc=cfg.min_ncc, threads=labels.threads, device=device))
+                                              min_ncc=cfg.min_ncc, eps=refine.ecc_eps, threads=labels.threads,
+                                              device=device))
     res = complete_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, labels, s)
     out = colmap.bundle_adjust(res.model, res.model.track_xy, fixed_intrinsics, refine.ba_max_error_px,
                                export_dir=export_dir, frames=frames,

@@ -116,6 +116,11 @@ class RefineConfig:
     # the refinement and completion BAs stop once the cost changes by less than this (relative; COLMAP's
     # 0 runs all 50 iterations): 1e-5 halves them for 0.01% of focal (docs/sfm.md, "Batched alignment")
     ba_function_tolerance: float = 1e-5
+    # the alignments (refinement's and completion's) stop once their correlation changes by less than
+    # this between iterations (OpenCV's criterion; its usual 1e-4 lets oscillating ones run to 50
+    # iterations): 1e-3 cut both stages' alignment by a fifth, with labels as accurate and 2% more at
+    # gaps 11-20 (docs/sfm.md, "The alignments' stopping rule")
+    ecc_eps: float = 1e-3
 
 
 @dataclass(frozen=True)
@@ -299,6 +304,9 @@ class SfmConfig:
             raise InputError(f"refine.patch_px must be odd and >= 5 (the patch side at 384 px), got {r.patch_px}")
         if not 0 <= r.ba_function_tolerance < 1:
             raise InputError(f"refine.ba_function_tolerance must be in [0, 1), got {r.ba_function_tolerance}")
+        if not 0 < r.ecc_eps < 1:
+            raise InputError(f"refine.ecc_eps must be in (0, 1) (OpenCV's usual 1e-4, the default 1e-3), "
+                             f"got {r.ecc_eps}")
         if r.max_shift_px <= 0 or r.ba_max_error_px <= 0 or not -1 <= r.min_ncc <= 1:
             raise InputError("refine.max_shift_px and refine.ba_max_error_px must be > 0, refine.min_ncc in [-1, 1]")
         if c.window < 1 or c.max_shift_px <= 0 or not -1 <= c.min_ncc <= 1:
@@ -401,6 +409,7 @@ NEW_FIELDS: dict[str, Any] = {
     "complete.frame_step": 1, "mapping.ba_local_max_refinements": 2, "mapping.ba_local_function_tolerance": 0.0,
     "mapping.ba_global_function_tolerance": 0.0, "mapping.ba_global_ignore_redundant_points": False,
     "matching.probe": False, "matching.probe_min_sift_density": 45.0, "intrinsics.focal_check.max_frames": 0,
+    "refine.ecc_eps": 1e-4,
 }
 
 

@@ -51,6 +51,9 @@ class RefineSettings:
     max_shift_px: float = 3.0   # larger moves are not trusted: the original observation is kept
     min_ncc: float = 0.8        # ECC correlation below this: the original observation is kept
     iterations: int = 50
+    # stop once the correlation changes by less than this (OpenCV's criterion and its usual value;
+    # the build passes refine.ecc_eps)
+    eps: float = 1e-4
     blur_sigma: float = 1.0     # Gaussian blur of the frames before aligning (noise, aliasing)
     threads: int = 2            # alignments run in this many threads (same result as 1)
     device: str = "auto"        # the batched aligner's torch device: "auto" is CUDA when present
@@ -138,7 +141,7 @@ def align_patch(template: np.ndarray, image: np.ndarray, A: np.ndarray, x0: np.n
     crop = image[yi - r:yi + r + 1, xi - r:xi + r + 1]
     t = np.asarray(x0, np.float64) - np.array([xi - r, yi - r]) - A @ np.array([c, c])
     warp = np.concatenate([A, t[:, None]], axis=1).astype(np.float32)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, s.iterations, 1e-4)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, s.iterations, s.eps)
     try:
         cc, warp = cv2.findTransformECC(template, crop, warp, cv2.MOTION_AFFINE, crit, None, 1)
     except cv2.error:
@@ -176,7 +179,7 @@ def align_settings(s: RefineSettings) -> AlignSettings:
     beyond ``max_shift_px`` or, after 10 iterations, correlates 0.1 below ``min_ncc`` (both are
     refused by :func:`trusted_many` in all but 0.7% of cases, measured against OpenCV on simulated
     completion candidates: docs/sfm.md, "Batched alignment")."""
-    return AlignSettings(iterations=s.iterations, max_shift_px=s.max_shift_px, give_up_margin_px=2.0,
+    return AlignSettings(iterations=s.iterations, eps=s.eps, max_shift_px=s.max_shift_px, give_up_margin_px=2.0,
                          give_up_ncc=s.min_ncc - 0.1, give_up_after=10)
 
 
@@ -259,7 +262,8 @@ def refine_model(model: SparseModel, frames: list[np.ndarray], mask: np.ndarray,
     is the eroded FOV mask; the alignments run in ``threads`` threads on ``device``. Returns the
     adjusted model and the stage's figures."""
     s = RefineSettings(patch_px=scaled_patch(cfg.patch_px, max(model.width, model.height)),
-                       max_shift_px=cfg.max_shift_px, min_ncc=cfg.min_ncc, threads=threads, device=device)
+                       max_shift_px=cfg.max_shift_px, min_ncc=cfg.min_ncc, eps=cfg.ecc_eps, threads=threads,
+                       device=device)
     res = refine_tracks(model, {int(f): frames[int(f)] for f in model.frame_ids}, mask, s)
     out = colmap.bundle_adjust(model, res.xy, fixed_intrinsics, cfg.ba_max_error_px,
                                export_dir=export_dir, frames=frames,
