@@ -168,8 +168,9 @@ def _align_chunk(templates: np.ndarray, frame: torch.Tensor, shape: tuple[int, i
         iw = v[0]
         # OpenCV masks template pixels whose nearest crop pixel lies outside its crop (weak texture
         # near a frame's dark border: without the mask 1.5% more decisions differ on the bladder).
-        # An affine map sends the template inside its crop when its four corners land 1e-3 px
-        # within: then the mask is all ones, and the unmasked arithmetic is the masked one.
+        # A pixel is masked once it maps below -0.5 or beyond last + 0.5 (it rounds outside); an affine
+        # map keeps every pixel inside its corners' hull, so with all four corners within 0.499 px of
+        # the crop the mask is all ones and the unmasked arithmetic is the masked one.
         cp = torch.matmul(M, corners)                               # (m,2,4)
         lp = last_px[act]
         inner = ((cp.amin(dim=2) >= -0.499) & (cp.amax(dim=2) <= lp[:, :, 0] + 0.499)).all(dim=1)

@@ -118,8 +118,8 @@ class RefineConfig:
     ba_function_tolerance: float = 1e-5
     # the alignments (refinement's and completion's) stop once their correlation changes by less than
     # this between iterations (OpenCV's criterion; its usual 1e-4 lets oscillating ones run to 50
-    # iterations): 1e-3 cut both stages' alignment by a fifth, with labels as accurate and 2% more at
-    # gaps 11-20 (docs/sfm.md, "The alignments' stopping rule")
+    # iterations): 1e-3 cut refinement by a fifth and completion by a third, with labels as accurate and
+    # 2% more at gaps 11-20 (docs/sfm.md, "The aligner's arithmetic and its stopping rule")
     ecc_eps: float = 1e-3
 
 
