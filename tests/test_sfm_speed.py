@@ -147,3 +147,50 @@ def test_threaded_verification_and_labelling_give_the_same_bytes(sim_graph):
         np.testing.assert_array_equal(ca, cb)
         for k in qa:
             np.testing.assert_array_equal(qa[k], qb[k])
+
+
+def test_per_frame_neighbours_give_the_labels_of_a_kd_tree_per_pair(sim_graph, monkeypatch):
+    # label_model finds each source frame's nearest points once for all its pairs' affine checks;
+    # with a KD-tree of every pair's own labels (source_neighbours off) the labels are the same bytes
+    from endomix.geometry import erode_mask
+    from endomix.labels.sfm import labels as L
+    from endomix.labels.sfm.colmap import parse_camera, reconstruct
+
+    sim, frames, mask, cfg, graph = sim_graph
+    model = reconstruct(graph, np.arange(len(frames)), 160, 160, parse_camera("SIMPLE_RADIAL", 160, 160),
+                        cfg.mapping, 0)
+    m = erode_mask(mask, cfg.mask_erode_px)
+    a = L.label_model(model, m, cfg.labels, seed=3)
+    monkeypatch.setattr(L, "source_neighbours", lambda view, k: None)
+    b = L.label_model(model, m, cfg.labels, seed=3)
+    assert len(a.pairs) > 100 and a.stats == b.stats and a.stats["affine_drop_ratio"] > 0
+    np.testing.assert_array_equal(a.pairs, b.pairs)
+    for ca, cb, qa, qb in zip(a.correspondences, b.correspondences, a.quality, b.quality, strict=True):
+        np.testing.assert_array_equal(ca, cb)
+        for k in qa:
+            np.testing.assert_array_equal(qa[k], qb[k])
+
+
+def test_pair_neighbours_equal_a_kd_tree_of_the_pair():
+    # subsets from dense to sparse: the sparse ones leave rows with fewer than k + 1 members among a
+    # point's frame neighbours, which fall back to the pair's own KD-tree
+    from scipy.spatial import cKDTree
+
+    from endomix.labels.sfm.labels import FrameView, pair_neighbours, source_neighbours
+
+    rng = np.random.default_rng(4)
+    n, k = 3000, 10
+    xy = rng.uniform(0, 384, (n, 2))
+    usable = rng.random(n) < 0.9
+    view = FrameView(xy, xy, np.ones(n), usable, np.ones(n, bool))
+    src = source_neighbours(view, 2 * k + 4)
+    np.testing.assert_array_equal(src.ids, np.flatnonzero(usable))
+    fallbacks = []
+    for keep in (0.95, 0.6, 0.3, 0.05):
+        ids = np.flatnonzero(usable & (rng.random(n) < keep))
+        got = pair_neighbours(src, ids, xy[ids], k)
+        _, want = cKDTree(xy[ids]).query(xy[ids], k=k + 1)
+        np.testing.assert_array_equal(got, want[:, 1:])
+        members = (np.isin(src.ids[src.nn[np.searchsorted(src.ids, ids)]], ids)).sum(1)
+        fallbacks.append(float(np.mean(members < k + 1)))
+    assert fallbacks[0] < 0.01 and fallbacks[-1] == 1.0, fallbacks  # both paths were taken

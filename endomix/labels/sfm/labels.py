@@ -203,12 +203,67 @@ def frame_view(model: SparseModel, index: int, mask: np.ndarray, cfg: LabelConfi
     return FrameView(xy, xy_pin, z, usable, visible)
 
 
-def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float) -> np.ndarray:
+@dataclass
+class SourceNeighbours:
+    """The nearest neighbours, in one source frame, of the points any of its pairs can label.
+
+    ``ids`` (sorted point ids: visible and usable in the frame, a superset of every pair's labels
+    with this source) and ``nn`` (len(ids), m) int32, row i the indices into ``ids`` of point i's
+    ``m`` nearest (itself first) by its projection ``xy`` in the frame.
+    """
+
+    ids: np.ndarray
+    nn: np.ndarray
+
+
+def source_neighbours(view: FrameView, m: int) -> SourceNeighbours:
+    """One KD-tree query for all pairs of a source frame (:func:`pair_neighbours` filters it)."""
+    ids = np.flatnonzero(view.visible & view.usable)
+    m = min(m, len(ids))
+    if m == 0:
+        return SourceNeighbours(ids, np.zeros((len(ids), 0), np.int32))
+    _, nn = cKDTree(np.asarray(view.xy[ids], np.float64)).query(view.xy[ids], k=m)
+    return SourceNeighbours(ids, np.asarray(nn, np.int32).reshape(len(ids), m))
+
+
+def pair_neighbours(src: SourceNeighbours, ids: np.ndarray, xs: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) indices into ``ids`` (a sorted subset of ``src.ids``; ``xs`` their source pixels) of
+    each label's ``k`` nearest labels of the pair, itself left out: what a KD-tree of the pair's own
+    labels gives (:func:`affine_outliers` without ``nn``).
+
+    A point's nearest labels of the pair are the pair's members among its nearest points of the
+    frame, in the same order, as long as ``k + 1`` of them are there; the rows where they are not
+    (sparse pairs, long gaps) are queried in a KD-tree of the pair's labels. Exact except for the
+    order of points at exactly equal distances.
+    """
+    n = len(ids)
+    pos = np.searchsorted(src.ids, ids)
+    member = np.full(len(src.ids), -1, np.int32)
+    member[pos] = np.arange(n, dtype=np.int32)
+    cand = member[src.nn[pos]]
+    keep = cand >= 0
+    cnt = np.cumsum(keep, axis=1, dtype=np.int32)
+    full = cnt[:, -1] >= k + 1 if cnt.shape[1] else np.zeros(n, bool)
+    rest = np.flatnonzero(~full)
+    keep &= cnt <= k + 1
+    keep[rest] = False
+    out = np.empty((n, k + 1), np.int64)
+    out[full] = cand[keep].reshape(-1, k + 1)
+    if len(rest):
+        xs = np.asarray(xs, np.float64)
+        _, nn = cKDTree(xs).query(xs[rest], k=k + 1)
+        out[rest] = nn
+    return out[:, 1:]
+
+
+def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float,
+                    nn: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: ``xt`` is more than ``px`` from the leave-one-out local affine prediction.
 
     For every label the affine map ``x_s -> x_t`` is fitted by least squares to its ``k`` nearest
     labels in the source (itself excluded) and evaluated at its own ``x_s``. With fewer than
-    ``k + 1`` labels nothing is flagged (too few to judge).
+    ``k + 1`` labels nothing is flagged (too few to judge). ``nn``: those neighbours, (N, k)
+    indices into ``xs`` (:func:`pair_neighbours`), else a KD-tree of ``xs`` finds them.
     """
     n = len(xs)
     out = np.zeros(n, bool)
@@ -216,8 +271,9 @@ def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float) -> np.nda
         return out
     xs = np.asarray(xs, np.float64)
     xt = np.asarray(xt, np.float64)
-    _, nn = cKDTree(xs).query(xs, k=k + 1)
-    nn = nn[:, 1:]  # drop the point itself (distance 0; duplicates only make the test stricter)
+    if nn is None:
+        _, nn = cKDTree(xs).query(xs, k=k + 1)
+        nn = nn[:, 1:]  # drop the point itself (distance 0; duplicates only make the test stricter)
     # Neighbour coordinates centred on the point, so the prediction is the fitted constant term:
     # the normal equations [[Sxx, Sxy, Sx], [Sxy, Syy, Sy], [Sx, Sy, k]] (+ a ridge, so collinear
     # neighbours stay solvable) solved for that term alone by its cofactors, all labels at once
@@ -234,9 +290,11 @@ def affine_outliers(xs: np.ndarray, xt: np.ndarray, k: int, px: float) -> np.nda
     return np.linalg.norm(xt - pred, axis=1) > px
 
 
-def _pair_labels(va: FrameView, vb: FrameView, cfg: LabelConfig, seed: int) -> tuple[np.ndarray, int, int, int]:
+def _pair_labels(va: FrameView, vb: FrameView, cfg: LabelConfig, seed: int,
+                 src: SourceNeighbours | None = None) -> tuple[np.ndarray, int, int, int]:
     """Point ids labelled in one pair (checks 2-5 of the module docstring), with the candidates,
-    RANSAC inliers and affine drops counted."""
+    RANSAC inliers and affine drops counted; ``src``: the source frame's neighbours
+    (:func:`source_neighbours` of ``va``), else the affine check queries a KD-tree of the pair."""
     vis = va.visible & vb.visible if cfg.require_target_visibility else va.visible
     ids = np.flatnonzero(vis & va.usable & vb.usable)
     n_cand = len(ids)
@@ -245,7 +303,9 @@ def _pair_labels(va: FrameView, vb: FrameView, cfg: LabelConfig, seed: int) -> t
     n_inl = len(ids)
     n_aff = 0
     if cfg.affine_check_k:
-        bad = affine_outliers(va.xy[ids], vb.xy[ids], cfg.affine_check_k, cfg.affine_check_px)
+        k, xs = cfg.affine_check_k, va.xy[ids]
+        nn = pair_neighbours(src, ids, xs, k) if src is not None and len(ids) >= k + 1 else None
+        bad = affine_outliers(xs, vb.xy[ids], k, cfg.affine_check_px, nn)
         n_aff = int(bad.sum())
         ids = ids[~bad]
     return ids, n_cand, n_inl, n_aff
@@ -255,41 +315,58 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: LabelConfig, seed: in
                 rng: np.random.Generator | None = None) -> LabelResult:
     """Labels for every registered pair up to ``cfg.max_gap`` apart (see the module docstring).
 
-    Pairs are labelled in ``cfg.threads`` threads: each pair's checks depend on that pair
+    Pairs are labelled in ``cfg.threads`` threads, one source frame at a time (its points' nearest
+    neighbours found once for all of its pairs' affine checks: :func:`source_neighbours`, the same
+    neighbours as a KD-tree per pair, at half its cost): each pair's checks depend on that pair
     alone (its RANSAC seeded with ``seed + pair index``; OpenCV's RNG is per thread) and the
     results are gathered in pair order, so the labels are the same bytes as in one thread.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     cand_pairs = label_pairs(model.frame_ids, cfg.max_gap)
-    pairs, corrs, pids = [], [], []
+    pairs, pids = [], []
     n_cand = n_inl = n_aff = dropped = 0
+    # label_pairs is source-major: each source frame's pairs are one run of consecutive indices
+    starts = np.flatnonzero(np.r_[True, cand_pairs[1:, 0] != cand_pairs[:-1, 0]]) if len(cand_pairs) else []
+    runs = [range(s, e) for s, e in zip(starts, [*starts[1:], len(cand_pairs)], strict=True)]
+    # 2k + 4 neighbours per frame point: < 1% of a pair's labels then need a KD-tree of the pair
+    m = 2 * cfg.affine_check_k + 4
+
+    def source_run(run: range) -> list[tuple[np.ndarray, int, int, int]]:
+        va = views[cand_pairs[run[0], 0]]
+        src = source_neighbours(va, m) if cfg.affine_check_k else None
+        return [_pair_labels(va, views[cand_pairs[p, 1]], cfg, seed + p, src) for p in run]
+
+    def pair_out(pair: tuple[int, int], ids: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        a, b = pair
+        va, vb = views[a], views[b]
+        kp_s = observed_xy(model, ids, int(model.frame_ids[a]), index)
+        kp_t = observed_xy(model, ids, int(model.frame_ids[b]), index)
+        obs = ((~np.isnan(kp_s[:, 0])).astype(np.uint8) * OBSERVED_SOURCE
+               | (~np.isnan(kp_t[:, 0])).astype(np.uint8) * OBSERVED_TARGET)
+        return (np.concatenate([va.xy[ids], vb.xy[ids]], axis=1).astype(np.float32),
+                {**{k: v[ids] for k, v in pq.items()}, "observed": obs,
+                 "residual_s_px": np.linalg.norm(va.xy[ids] - kp_s, axis=1).astype(np.float32),
+                 "residual_t_px": np.linalg.norm(vb.xy[ids] - kp_t, axis=1).astype(np.float32)})
+
     with ThreadPoolExecutor(max(1, cfg.threads)) as ex:
         views = list(ex.map(lambda i: frame_view(model, i, mask, cfg), range(len(model.frame_ids))))
-        found = ex.map(lambda p: _pair_labels(views[cand_pairs[p, 0]], views[cand_pairs[p, 1]], cfg, seed + p),
-                       range(len(cand_pairs)))
+        found = (r for rs in ex.map(source_run, runs) for r in rs)
         for (a, b), (ids, nc, ni, na) in zip(cand_pairs, found, strict=True):
-            va, vb = views[a], views[b]
             n_cand, n_inl, n_aff = n_cand + nc, n_inl + ni, n_aff + na
             if len(ids) < cfg.min_corr_per_pair:
                 dropped += 1
                 continue
             if cfg.max_corr_per_pair and len(ids) > cfg.max_corr_per_pair and rng is not None:
                 ids = np.sort(rng.choice(ids, cfg.max_corr_per_pair, replace=False))
-            corrs.append(np.concatenate([va.xy[ids], vb.xy[ids]], axis=1).astype(np.float32))
-            pairs.append((a, b))
+            pairs.append((int(a), int(b)))
             pids.append(ids)
-    pq = point_quality(model)
-    index = track_index(model)
-    quality = []
-    for (a, b), ids in zip(pairs, pids, strict=True):
-        kp_s = observed_xy(model, ids, int(model.frame_ids[a]), index)
-        kp_t = observed_xy(model, ids, int(model.frame_ids[b]), index)
-        obs = ((~np.isnan(kp_s[:, 0])).astype(np.uint8) * OBSERVED_SOURCE
-               | (~np.isnan(kp_t[:, 0])).astype(np.uint8) * OBSERVED_TARGET)
-        quality.append({**{k: v[ids] for k, v in pq.items()}, "observed": obs,
-                        "residual_s_px": np.linalg.norm(views[a].xy[ids] - kp_s, axis=1).astype(np.float32),
-                        "residual_t_px": np.linalg.norm(views[b].xy[ids] - kp_t, axis=1).astype(np.float32)})
+        pq = point_quality(model)
+        index = track_index(model)
+        # each pair's stored coordinates and quality depend on that pair alone: threads, pair order
+        outs = list(ex.map(pair_out, pairs, pids))
+    corrs = [c for c, _ in outs]
+    quality = [q for _, q in outs]
     counts = [len(c) for c in corrs]
     stats = {
         "pairs_considered": int(len(cand_pairs)),
