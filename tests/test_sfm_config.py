@@ -80,7 +80,7 @@ def test_flat_keys_name_every_field_once_and_the_old_defaults_hold():
     added = {k: flat[k] for k in NEW_FIELDS if k in flat}
     assert added == {"complete.frame_step": 2, "mapping.ba_local_max_refinements": 1,
                      "mapping.ba_global_ignore_redundant_points": True, "intrinsics.focal_check.max_frames": 20,
-                     "refine.ecc_eps": 1e-3}
+                     "refine.ecc_eps": 1e-3, "mapping.ba_global_function_tolerance": 1e-5}
     assert {k: flat[k] for k in OLD_DEFAULTS} == OLD_DEFAULTS
     # the one default changed on purpose (issue 18): the focal check is on, on at most 20 frames
     assert flat["focal_check_factors"] == [1.2, 0.6, 0.35]
