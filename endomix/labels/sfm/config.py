@@ -79,13 +79,14 @@ class MappingConfig:
     ba_global_frames_ratio: float = 3.0
     ba_global_points_ratio: float = 3.0
     # refinement and completion bundle-adjust the whole model again, so the mapper's local BAs stop
-    # after one round (COLMAP: 2), its global BAs prune redundant points (COLMAP's option) and stop
-    # once the cost changes by less than 1e-5 (COLMAP: 0, every iteration; the mapper 1.7x faster,
-    # docs/sfm.md "The mapper's global tolerance and the labelling's neighbours"). With one global
-    # round and a local tolerance of 1e-4 as well, a self-calibration started 6x too long stayed
-    # there (tests/test_focal_check.py, 160 px): those stay COLMAP's (docs/sfm.md, "Fewer
-    # alignments and lighter mapping")
-    ba_global_max_refinements: int = 5
+    # after one round (COLMAP: 2), its global BAs prune redundant points (COLMAP's option), stop
+    # once the cost changes by less than 1e-5 (COLMAP: 0, every iteration) and run at most two
+    # refinement rounds (COLMAP: 5): the mapper about 2x faster, the labels as accurate (docs/sfm.md
+    # "The mapper's global tolerance and the labelling's neighbours"). With one global round and a
+    # local tolerance of 1e-4 as well, a self-calibration started 6x too long stayed there
+    # (tests/test_focal_check.py, 160 px): those stay COLMAP's (docs/sfm.md, "Fewer alignments and
+    # lighter mapping")
+    ba_global_max_refinements: int = 2
     ba_local_max_refinements: int = 1
     ba_local_function_tolerance: float = 0.0
     ba_global_function_tolerance: float = 1e-5
