@@ -197,8 +197,8 @@ def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
 
     cfg = AuditConfig()
     # builds with track completion (the default; docs/audit.md "Calibration"): one limit at every size
-    assert cfg.residual_limit(192, 192) == pytest.approx(0.86) and cfg.residual_limit(384, 384) == pytest.approx(0.86)
-    assert cfg.observed_limit(256, 256) == pytest.approx(0.427)
+    assert cfg.residual_limit(192, 192) == pytest.approx(0.82) and cfg.residual_limit(384, 384) == pytest.approx(0.82)
+    assert cfg.observed_limit(256, 256) == pytest.approx(0.21)
     # builds without it (pipelines/sfm_fast.toml): the earlier table, by size
     old = {"completed": False}
     assert cfg.residual_limit(192, 192, **old) == pytest.approx(0.61)
@@ -234,12 +234,13 @@ def test_self_audit_residual_limit_depends_on_the_image_size(tmp_path):
         build_dataset(out, [{"id": name}], lambda u, r, c: [rec], None, BuildSpec(command="test", config={}, seed=0))
         return audit_dataset(out, None, AuditConfig()).summary["clips"][0]
 
-    # with completion: the simulated default clips' worst p95 was 0.78 px, their least share 47.4%
-    done = clip(384, 0.78, "done384", both=0.5, completed=True)
-    assert done["flags"] == [] and done["residual_p95_limit"] == pytest.approx(0.86), done
-    worse = clip(384, 1.2, "worse384", both=0.3, completed=True)
-    assert worse["flags"] == ["residual p95 1.20 px above 0.86 px (the limit at 384x384)",
-                              "only 30.0% of labels observed in both frames (below 42.7%, the limit at 384x384)"]
+    # with completion: the simulated default clips' worst p95 was 0.75 px, their least share 23.4%
+    # (the demo's 256 px clips: 0.77 px, 24.4%)
+    done = clip(384, 0.77, "done384", both=0.244, completed=True)
+    assert done["flags"] == [] and done["residual_p95_limit"] == pytest.approx(0.82), done
+    worse = clip(384, 1.2, "worse384", both=0.15, completed=True)
+    assert worse["flags"] == ["residual p95 1.20 px above 0.82 px (the limit at 384x384)",
+                              "only 15.0% of labels observed in both frames (below 21.0%, the limit at 384x384)"]
     # without completion, the earlier limits: the sfm_fast demo's 0.64 px and 14% pass at 256 px
     demo = clip(256, 0.644, "demo256")
     assert abs(demo["residual_p95"] - 0.644) < 0.01 and demo["residual_p95_limit"] == pytest.approx(0.68)

@@ -10,9 +10,10 @@ from endomix.errors import InputError
 
 # (image diagonal px, residual p95 limit px), from benchmarks/self_audit_calibration.py (docs/audit.md,
 # "Calibration"): 1.1 x the largest clip p95 of the default labelling at that size or a smaller one,
-# calibrated on simulated clips built with track refinement and completion (the default)
-RESIDUAL_P95_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.86), (256, 0.86), (384, 0.86)))
-OBSERVED_BOTH_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.427), (256, 0.427), (384, 0.427)))
+# calibrated on simulated clips built with track refinement and completion (the default, completion
+# on every other frame since complete.frame_step = 2: fewer labels observed in both frames)
+RESIDUAL_P95_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.82), (256, 0.82), (384, 0.82)))
+OBSERVED_BOTH_LIMITS = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.21), (256, 0.21), (384, 0.21)))
 # ... and on builds without track completion (complete_tracks = false, e.g. pipelines/sfm_fast.toml),
 # whose tracks are shorter: fewer labels observed in both frames, observations fitting closer
 RESIDUAL_P95_LIMITS_UNCOMPLETED = tuple((float(np.hypot(n, n)), lim) for n, lim in ((192, 0.61), (256, 0.68),
