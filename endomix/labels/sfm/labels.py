@@ -243,7 +243,7 @@ def pair_neighbours(src: SourceNeighbours, ids: np.ndarray, xs: np.ndarray, k: i
     cand = member[src.nn[pos]]
     keep = cand >= 0
     cnt = np.cumsum(keep, axis=1, dtype=np.int32)
-    full = cnt[:, -1] >= k + 1 if cnt.shape[1] else np.zeros(n, bool)
+    full = cnt[:, -1] >= k + 1
     rest = np.flatnonzero(~full)
     keep &= cnt <= k + 1
     keep[rest] = False
@@ -331,6 +331,8 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: LabelConfig, seed: in
     runs = [range(s, e) for s, e in zip(starts, [*starts[1:], len(cand_pairs)], strict=True)]
     # 2k + 4 neighbours per frame point: < 1% of a pair's labels then need a KD-tree of the pair
     m = 2 * cfg.affine_check_k + 4
+    pq = point_quality(model)
+    index = track_index(model)
 
     def source_run(run: range) -> list[tuple[np.ndarray, int, int, int]]:
         va = views[cand_pairs[run[0], 0]]
@@ -361,8 +363,6 @@ def label_model(model: SparseModel, mask: np.ndarray, cfg: LabelConfig, seed: in
                 ids = np.sort(rng.choice(ids, cfg.max_corr_per_pair, replace=False))
             pairs.append((int(a), int(b)))
             pids.append(ids)
-        pq = point_quality(model)
-        index = track_index(model)
         # each pair's stored coordinates and quality depend on that pair alone: threads, pair order
         outs = list(ex.map(pair_out, pairs, pids))
     corrs = [c for c, _ in outs]
