@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from endomix.errors import InputError
 from matcher.model import sample_descriptors
@@ -160,6 +161,37 @@ def usable_points(
     return ok
 
 
+class _PoiChannelsLast(torch.autograd.Function):
+    """``fs @ ft^T``, (B, K, C) x (B, P, C) -> (B, K, P), for a channels-last map ``ft`` flattened to
+    (B, P, C) (contiguous). Its backward gives the map's gradient as (B, P, C), the map's own layout:
+    autograd's backward of ``bmm`` returns it as (B, C, P), and every layer of the decoder behind
+    would then convert it, forward and backward (about a fifth of a tiny training step on the CPU).
+    The three products are also the fast forms of these shapes (the slow one is 10x slower)."""
+
+    @staticmethod
+    def forward(ctx, fs: Tensor, ft: Tensor) -> Tensor:
+        ctx.save_for_backward(fs, ft)
+        return torch.bmm(fs, ft.transpose(1, 2))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        fs, ft = ctx.saved_tensors
+        g = g.contiguous()
+        g_fs = torch.bmm(g, ft) if ctx.needs_input_grad[0] else None
+        g_ft = torch.bmm(g.transpose(1, 2), fs) if ctx.needs_input_grad[1] else None
+        return g_fs, g_ft
+
+
+def _poi(fs: Tensor, ft: Tensor) -> Tensor:
+    """The POI convolution: cosines of the (B, K, C) source descriptors with every cell of the
+    (B, C, Hn, Wn) target map, (B, K, Hn*Wn), in the map's layout (see :class:`_PoiChannelsLast`)."""
+    b, c = ft.shape[:2]
+    if ft.is_contiguous(memory_format=torch.channels_last) and not ft.is_contiguous():
+        return _PoiChannelsLast.apply(fs, ft.permute(0, 2, 3, 1).reshape(b, -1, c))
+    return torch.bmm(fs, ft.flatten(2))
+
+
 def rmsr_loss(
     desc_s: dict[int, Tensor],
     desc_t: dict[int, Tensor],
@@ -225,7 +257,7 @@ def rmsr_loss(
                 fs = desc_s[n].float()
             else:
                 fs = sample_descriptors(desc_s[n].float(), safe_s, n)  # (B, K, C)
-            logits = cfg.sigma * torch.bmm(fs, ft.flatten(2))  # (B, K, Hn*Wn): the POI convolution
+            logits = cfg.sigma * _poi(fs, ft)  # (B, K, Hn*Wn): the POI convolution
             col, row = cell_index(safe_t, n, hn, wn)
             true_logit = logits.gather(2, (row * wn + col)[..., None])[..., 0]
             if mask_t is not None:

@@ -491,6 +491,16 @@ def _unit_descriptors(x: Tensor) -> Tensor:
         return l2_normalize(x.float(), dim=1)
 
 
+def _pointwise(conv: nn.Conv2d, x: Tensor) -> Tensor:
+    """``conv(x)`` for a 1x1 convolution; a matrix product over the channels where ``x`` is
+    channels-last, as the decoder's maps are (Reassemble's tokens are): the output stays
+    channels-last. At full resolution the convolution itself converts that layout back and forth,
+    forward and backward (a quarter of the head's time on the CPU)."""
+    if x.dim() != 4 or not x.is_contiguous(memory_format=torch.channels_last) or x.is_contiguous():
+        return conv(x)
+    return F.linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), conv.bias).permute(0, 3, 1, 2)
+
+
 def _upsample(x: Tensor, size: tuple[int, int], align_corners: bool = False) -> Tensor:
     # align_corners=False keeps the half-pixel geometry that sample_descriptors assumes at every scale;
     # True only where a model was trained with it (DPT, the authors' weights).
@@ -650,9 +660,11 @@ class Decoder(nn.Module):
         fused = {8: p8, 4: p4, 2: p2}
         out = {n: _segment(self, self._coarse, n, fused[n], finish) for n in (8, 4, 2) if n in scales}
         if 1 in scales and points is not None:
-            b = p2.shape[0] // 2
-            out[1] = (_segment(self, self._full_at, p2[:b], points, (h, w), finish),
-                      _segment(self, self._full, p2[b:], (h, w), finish))
+            # split, not two slices: its backward is one concatenation, where each slice's backward
+            # writes a zero map of the whole batch and the two are then added
+            p2_s, p2_t = p2.split(p2.shape[0] // 2)
+            out[1] = (_segment(self, self._full_at, p2_s, points, (h, w), finish),
+                      _segment(self, self._full, p2_t, (h, w), finish))
         elif 1 in scales:
             # The full-resolution head: its activations dominate training memory.
             out[1] = _segment(self, self._full, p2, (h, w), finish)
@@ -664,7 +676,8 @@ class Decoder(nn.Module):
     def _full(self, p2: Tensor, hw: tuple[int, int], finish: Callable[[Tensor], Tensor]) -> Tensor:
         if hasattr(self, "head"):
             return finish(self.head(p2, None, hw))
-        return finish(self.head_post(_upsample(self.head_pre(p2), hw, self.align_corners)))
+        conv, act, last = self.head_post
+        return finish(_pointwise(last, act(conv(_upsample(self.head_pre(p2), hw, self.align_corners)))))
 
     def _full_at(self, p2: Tensor, pts: Tensor, hw: tuple[int, int], finish: Callable[[Tensor], Tensor]) -> Tensor:
         """``sample_descriptors(self._full(p2, hw, finish), pts, 1)``, (B, K, C), computed on the windows
@@ -807,7 +820,7 @@ class EndoMatcher(nn.Module):
             if n == 1 and points is not None:
                 desc_s[n], desc_t[n] = maps[n]
             else:
-                desc_s[n], desc_t[n] = maps[n][:b], maps[n][b:]
+                desc_s[n], desc_t[n] = maps[n].split(b)  # one concatenation in the backward (Decoder)
         return desc_s, desc_t
 
     @property

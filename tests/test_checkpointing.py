@@ -83,7 +83,7 @@ def _loss_grads(batch, checkpointing: bool, bf16: bool = False, dropout: float =
                 m.p = dropout
     calls = {"block": 0, "head": 0}
     model.encoder.vit.blocks[0].register_forward_pre_hook(lambda *_: calls.__setitem__("block", calls["block"] + 1))
-    model.decoder.head_post.register_forward_pre_hook(lambda *_: calls.__setitem__("head", calls["head"] + 1))
+    model.decoder.head_post[0].register_forward_pre_hook(lambda *_: calls.__setitem__("head", calls["head"] + 1))
     model.train()
     torch.manual_seed(3)
     d_s, d_t = model(batch["image_s"], batch["image_t"], amp_dtype=torch.bfloat16 if bf16 else None,

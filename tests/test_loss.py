@@ -294,3 +294,29 @@ def test_bad_inputs():
         rmsr_loss({1: ds[1]}, dt, ps, pt)
     with pytest.raises(InputError, match="clip_fraction"):
         LossConfig(clip_fraction=1.0)
+
+
+def test_channels_last_maps_give_the_same_loss_and_gradients_in_their_layout():
+    # The decoder's maps are channels-last (Reassemble's tokens); the loss then takes the POI product
+    # in that layout (matcher.loss._PoiChannelsLast), and the maps' gradients must come back in it.
+    b, k = 2, 9
+    ds, dt = _maps(b, 16, 11), _maps(b, 16, 12)
+    ps, pt = _points(b, k, 13)
+    valid = torch.ones(b, k, dtype=torch.bool)
+    valid[1, -2:] = False
+    mask = _circle_mask(b)
+    runs = []
+    for layout in (torch.contiguous_format, torch.channels_last):
+        s = {n: m.detach().contiguous(memory_format=layout).requires_grad_() for n, m in ds.items()}
+        t = {n: m.detach().contiguous(memory_format=layout).requires_grad_() for n, m in dt.items()}
+        out = rmsr_loss(s, t, ps, pt, valid, mask_t=mask)
+        out.loss.backward()
+        runs.append((out, s, t))
+    (ref, s_ref, t_ref), (new, s_new, t_new) = runs
+    assert torch.equal(new.kept, ref.kept)
+    torch.testing.assert_close(new.per_point, ref.per_point, rtol=1e-6, atol=1e-6)
+    for n in SCALES:
+        assert t_new[n].grad.is_contiguous(memory_format=torch.channels_last) or t_new[n].shape[-1] == 1
+        torch.testing.assert_close(t_new[n].grad, t_ref[n].grad, rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(s_new[n].grad, s_ref[n].grad, rtol=1e-5, atol=1e-7)
+        assert float(t_ref[n].grad.abs().max()) > 0

@@ -412,3 +412,31 @@ def test_seeded_build_is_reproducible_and_leaves_global_rng_alone():
     assert torch.equal(torch.random.get_rng_state(), state)
     pa, pb, pc = (torch.cat([p.flatten() for p in m.parameters()]) for m in (a, b, c))
     assert torch.equal(pa, pb) and not torch.equal(pa, pc)
+
+
+def test_decoder_maps_are_channels_last_and_the_pointwise_head_equals_its_conv():
+    # The training speed-ups of the loss and the full-resolution head assume the decoder's maps are
+    # channels-last (they follow Reassemble's transposed tokens): say so if that ever changes.
+    model = build_model(dataclasses.replace(PRESETS["tiny"], img_size=SIZE), seed=0)
+    img_s, img_t = _pair(12)
+    with torch.no_grad():
+        d_s, d_t = model(img_s, img_t)
+    for n in (1, 2, 4, 8):
+        assert d_t[n].is_contiguous(memory_format=torch.channels_last) and not d_t[n].is_contiguous(), n
+    conv = model.decoder.head_post[2]
+    g = torch.Generator().manual_seed(13)
+    x = torch.randn(2, conv.in_channels, 9, 7, generator=g)
+    w = torch.randn(2, conv.out_channels, 9, 7, generator=g)
+    runs = []
+    for layout in (torch.contiguous_format, torch.channels_last):
+        conv.zero_grad()
+        xi = x.clone(memory_format=layout).requires_grad_()
+        y = matcher.model._pointwise(conv, xi)
+        (y * w).sum().backward()
+        runs.append((y.detach(), xi.grad, conv.weight.grad.clone(), conv.bias.grad.clone()))
+    (y_ref, *g_ref), (y_new, *g_new) = runs
+    assert torch.equal(y_ref, conv(x).detach())  # NCHW: the conv itself
+    assert y_new.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(y_new, y_ref, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g_new, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

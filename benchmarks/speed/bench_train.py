@@ -117,9 +117,15 @@ def main() -> None:
     ap.add_argument("--mgda", action="store_true")
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    ap.add_argument("--glibc-malloc", action="store_true",
+                    help="leave glibc's malloc as it is (endomix train keeps freed memory: endomix.malloc)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
+        if not a.glibc_malloc:
+            from endomix.malloc import keep_freed_memory
+
+            keep_freed_memory()  # as endomix train does
         print(json.dumps(one(a.only, a.batch, a.size, a.mgda, a.steps, a.threads)))
         return
     cases = (
@@ -150,7 +156,7 @@ def main() -> None:
             str(a.steps),
             "--threads",
             str(a.threads),
-        ] + (["--mgda"] if mgda else [])
+        ] + (["--mgda"] if mgda else []) + (["--glibc-malloc"] if a.glibc_malloc else [])
         out = subprocess.run(
             cmd, cwd=REPO, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)}
         )

@@ -33,7 +33,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--losses", type=Path, help="also write every step's loss and seconds (JSON), to compare "
                     "two code trees' loss curves (benchmarks/speed/plot_step_losses.py)")
+    ap.add_argument("--glibc-malloc", action="store_true",
+                    help="leave glibc's malloc as it is (endomix train keeps freed memory: endomix.malloc)")
     a = ap.parse_args(argv)
+    if not a.glibc_malloc:
+        from endomix.malloc import keep_freed_memory
+
+        keep_freed_memory()
 
     import dataclasses
 
