@@ -18,7 +18,7 @@ Data (all built by the toolkit from the built-in simulator and ../shared/data):
 - validation (never a test set): exact depth labels and synthetic pairs of a simulated colon (seed 4)
   and bronchus (seed 5).
 
-Arms (pipelines/experiment_{a,b,c,d}.toml, tiny preset, 128 px, batch 4, 300 steps, seeds 0, 1, 2):
+Arms (pipelines/experiment_{a,b,c,d}.toml, tiny preset, 128 px, batch 4, 600 steps, seeds 0, 1, 2):
 (a) synthetic only, (b) the EndoMix mix with MGDA, (c) progressive (synthetic, then real labels with the
 ResNet frozen), (d) real labels only ("Endo-Real"). The target warp (``p_warp = 1``) is decided on the
 validation set: arms (a) and (b) are trained at seed 0 with and without it; (a) keeps the better for
