@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import logging
 import math
 import os
 import subprocess
@@ -357,6 +358,16 @@ val_fraction = 0.0
     assert any(not torch.equal(s1[k], s2[k]) for k in s1 if k.startswith("decoder."))
     model, state = load_model_from_checkpoint(tmp_path / "run" / "best.pt")
     assert not model.training and state["stage_name"] == "second" and model.cfg.img_size == 64
+
+
+def test_stage_line_names_the_training_domains_not_the_validation_ones(tmp_path, two_domains, caplog):
+    # trained on dA, validated on dB: the run indexes both domains, its training pairs are dA's alone
+    cfg = load_train_config(_recipe(tmp_path))
+    with caplog.at_level(logging.INFO, logger="matcher.train.loop"):
+        train(cfg, [two_domains[0]], tmp_path / "run", RunOptions(device="cpu", val_data=(two_domains[1],),
+                                                                   max_steps=1))
+    lines = [r.getMessage() for r in caplog.records if "training pairs (" in r.getMessage()]
+    assert lines and all("training pairs (dA)," in line for line in lines), lines
 
 
 def test_cli_train_prints_parameters_table_and_checkpoints(tmp_path, two_domains):

@@ -274,7 +274,8 @@ class Trainer:
             len(self.cfg.stages),
             stage.name,
             len(data.train),
-            ", ".join(data.domain_names),
+            # the domains of the training pairs only: domain_names also indexes the validation domains
+            ", ".join(data.domain_names[i] for i in sorted(set(data.train.domain_index.tolist()))),
             0 if data.val is None else len(data.val),
             data.steps_per_epoch,
             stage.epochs,
