@@ -18,7 +18,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from endomix.errors import InputError
-from matcher.model import sample_descriptors
+from matcher.model import is_channels_last, sample_descriptors
 
 
 @dataclass(frozen=True)
@@ -164,9 +164,9 @@ def usable_points(
 class _PoiChannelsLast(torch.autograd.Function):
     """``fs @ ft^T``, (B, K, C) x (B, P, C) -> (B, K, P), for a channels-last map ``ft`` flattened to
     (B, P, C) (contiguous). Its backward gives the map's gradient as (B, P, C), the map's own layout:
-    autograd's backward of ``bmm`` returns it as (B, C, P), and every layer of the decoder behind
-    would then convert it, forward and backward (about a fifth of a tiny training step on the CPU).
-    The three products are also the fast forms of these shapes (the slow one is 10x slower)."""
+    autograd's backward of ``bmm`` returns it as (B, C, P), which the decoder's layers behind then
+    convert (29-36 ms of copies in a 520 ms tiny step at 128 px). The three products are also the fast
+    forms of these shapes (autograd's form of the map's gradient is 10x slower)."""
 
     @staticmethod
     def forward(ctx, fs: Tensor, ft: Tensor) -> Tensor:
@@ -187,7 +187,7 @@ def _poi(fs: Tensor, ft: Tensor) -> Tensor:
     """The POI convolution: cosines of the (B, K, C) source descriptors with every cell of the
     (B, C, Hn, Wn) target map, (B, K, Hn*Wn), in the map's layout (see :class:`_PoiChannelsLast`)."""
     b, c = ft.shape[:2]
-    if ft.is_contiguous(memory_format=torch.channels_last) and not ft.is_contiguous():
+    if is_channels_last(ft):
         return _PoiChannelsLast.apply(fs, ft.permute(0, 2, 3, 1).reshape(b, -1, c))
     return torch.bmm(fs, ft.flatten(2))
 

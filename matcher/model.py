@@ -491,12 +491,19 @@ def _unit_descriptors(x: Tensor) -> Tensor:
         return l2_normalize(x.float(), dim=1)
 
 
+def is_channels_last(x: Tensor) -> bool:
+    """A 4-D tensor laid out channels-last and not also NCHW (the decoder's maps: they follow
+    Reassemble's transposed tokens)."""
+    return x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+
+
 def _pointwise(conv: nn.Conv2d, x: Tensor) -> Tensor:
     """``conv(x)`` for a 1x1 convolution; a matrix product over the channels where ``x`` is
-    channels-last, as the decoder's maps are (Reassemble's tokens are): the output stays
-    channels-last. At full resolution the convolution itself converts that layout back and forth,
-    forward and backward (a quarter of the head's time on the CPU)."""
-    if x.dim() != 4 or not x.is_contiguous(memory_format=torch.channels_last) or x.is_contiguous():
+    channels-last (:func:`is_channels_last`), so that the output stays channels-last: at full
+    resolution the convolution itself converts that layout back and forth in its backward (with the
+    loss's product in the same layout, the head's forward and backward went from 117 to 84 ms at
+    128 px, batch 4, one thread)."""
+    if not is_channels_last(x):
         return conv(x)
     return F.linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), conv.bias).permute(0, 3, 1, 2)
 
